@@ -1,0 +1,3 @@
+from qrts_swarm.cli.main import main
+
+main()

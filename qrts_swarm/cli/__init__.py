@@ -1,0 +1,1 @@
+"""cli: the thin `qrts-swarm` command."""

@@ -1,0 +1,194 @@
+"""Every parameter of a run in one typed object, the paper's (or the Robotarium's) value as default.
+
+    cfg = Config()                                    # the paper's setting
+    cfg = Config(agents=8, learning=LearningConfig(step_delay=0))
+    cfg = Config.from_dict(json.load(open("run.json"))["config"])
+
+Sections: `robot` (GRITSBot-X and arena, DESIGN.md §2), `sensors` (the 4 ultrasonic rays, Table 1),
+`reward` (the 13 pose cases of Fig. 2/3), `learning` (eqs. 1-3, epsilon, step delay),
+`avoidance` (Algorithm 1 and the robust barrier certificate). `Config.validate()` raises
+`ConfigError` with one line naming the field and what is accepted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A config value is outside what is accepted; the message names the field and the fix."""
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """GRITSBot-X unicycles in the Robotarium arena (rps constants)."""
+
+    time_step: float = 0.033  # s, forward Euler step of the Robotarium
+    wheel_radius: float = 0.016  # m
+    base_length: float = 0.105  # m, distance between the wheels
+    max_wheel_speed: float = 12.5  # rad/s, per-wheel clip
+    diameter: float = 0.11  # m
+    arena: tuple[float, float, float, float] = (-1.6, 1.6, -1.0, 1.0)  # x_min, x_max, y_min, y_max
+    collision_distance: float = 0.135  # m, rps collision check after the centre offset
+    collision_offset: float = 0.025  # m, rps moves each centre this far forward before checking
+    max_robots: int = 50
+    # The paper's actions: constant linear speed, angular speed +w (left), -w (right) or 0.
+    # 0.12 m/s with 1.2 rad/s keeps both wheels at <= 11.4 rad/s, under the 12.5 clip.
+    linear_speed: float = 0.12  # m/s
+    angular_speed: float = 1.2  # rad/s
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Four ultrasonic range sensors: three at the front, one at the back (paper §2.1)."""
+
+    angles_deg: tuple[float, ...] = (60.0, 0.0, -60.0, 180.0)  # front-left, front, front-right, back
+    max_range: float = 1.0  # m; no echo within range -> inf
+    noise_std: float = 0.0  # m, Gaussian noise on a finite reading
+    dropout: float = 0.0  # probability that a reading is lost (reads inf)
+    near: float = 0.2  # Table 1: d <= near -> state 1
+    mid: float = 0.5  # Table 1: near < d <= mid -> state 2; d > mid (and inf) -> state 3
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Values of the 13 pose cases of Fig. 2/3 (the paper gives none; these are ours, see docs/learning.md)."""
+
+    inside: float = 1.0  # general reward for being inside the track
+    outside: float = -1.0  # general penalty for being outside
+
+
+@dataclass(frozen=True)
+class LearningConfig:
+    """Q-learning (eq. 1) and Q-RTS (eqs. 2-3), paper §2.2, §2.4, §2.6.3."""
+
+    alpha: float = 0.2  # learning rate
+    gamma: float = 0.8  # discount
+    epsilon: float = 0.8  # probability of a random action while training
+    eval_epsilon: float = 0.0  # while evaluating
+    beta: float = 0.1  # independence factor of eq. 2 (1 = independent agents)
+    step_delay: int = 1  # D: hold an action D iterations after each Q-learning step
+    far_away_search: bool = True  # no sensor sees the track -> random action != previous
+
+
+@dataclass(frozen=True)
+class AvoidanceConfig:
+    """Collision avoidance (Algorithm 1) and the barrier certificate run on every robot."""
+
+    nearby_distance: float = 0.3  # m, another robot this close pauses learning
+    goal_distance: float = 0.3  # m, goal ahead along the heading
+    barrier_gain: float = 150.0  # rps create_unicycle_differential_drive_barrier_certificate_with_boundary
+    safety_radius: float = 0.17  # m
+    projection_distance: float = 0.05  # m
+    disturbance: float = 5.0  # rad/s, wheel-speed disturbance box
+    certificate: bool = True  # run the robust certificate on all robots every tick
+
+
+@dataclass(frozen=True)
+class Config:
+    """One run: the swarm, the protocol (episodes of `iterations` ticks) and every section above."""
+
+    agents: int = 4
+    iterations: int = 5000  # per episode ("simulation" in the paper)
+    episodes: int = 200  # 200 x 5000 = 1M iterations
+    track: str = "ellipse"  # a preset name or a path to a JSON track
+    seed: int = 0
+    aggregation: str = "coordinator"  # coordinator | p2p | independent
+    clock: str = "lockstep"  # lockstep | realtime
+    reset: str = "arena"  # where robots start an episode: arena (anywhere) | track (inside it)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    learning: LearningConfig = field(default_factory=LearningConfig)
+    avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
+
+    AGGREGATIONS = ("coordinator", "p2p", "independent")
+    CLOCKS = ("lockstep", "realtime")
+    RESETS = ("arena", "track")
+
+    def replace(self, **changes: Any) -> "Config":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "Config":
+        """Build a Config from nested dicts (a JSON config file); unknown keys are errors."""
+        return _from_dict(cls, data, "")
+
+    def validate(self) -> "Config":
+        lr = self.learning
+        checks = [
+            (isinstance(self.agents, int) and 1 <= self.agents <= self.robot.max_robots,
+             "agents", f"an integer from 1 to {self.robot.max_robots}"),
+            (isinstance(self.iterations, int) and self.iterations >= 1, "iterations", "an integer >= 1"),
+            (isinstance(self.episodes, int) and self.episodes >= 1, "episodes", "an integer >= 1"),
+            (self.aggregation in self.AGGREGATIONS, "aggregation", " | ".join(self.AGGREGATIONS)),
+            (self.clock in self.CLOCKS, "clock", " | ".join(self.CLOCKS)),
+            (self.reset in self.RESETS, "reset", " | ".join(self.RESETS)),
+            (0.0 <= lr.alpha <= 1.0, "learning.alpha", "a number in [0, 1]"),
+            (0.0 <= lr.gamma < 1.0, "learning.gamma", "a number in [0, 1)"),
+            (0.0 <= lr.epsilon <= 1.0, "learning.epsilon", "a number in [0, 1]"),
+            (0.0 <= lr.eval_epsilon <= 1.0, "learning.eval_epsilon", "a number in [0, 1]"),
+            (0.0 <= lr.beta <= 1.0, "learning.beta", "a number in [0, 1]"),
+            (isinstance(lr.step_delay, int) and 0 <= lr.step_delay <= 100, "learning.step_delay",
+             "an integer from 0 to 100"),
+            (len(self.sensors.angles_deg) == 4, "sensors.angles_deg", "four angles in degrees"),
+            (self.sensors.max_range > 0, "sensors.max_range", "a positive distance in metres"),
+            (0.0 <= self.sensors.dropout <= 1.0, "sensors.dropout", "a probability in [0, 1]"),
+            (self.sensors.noise_std >= 0, "sensors.noise_std", "a non-negative distance in metres"),
+            (0 < self.sensors.near < self.sensors.mid, "sensors.near/mid", "0 < near < mid"),
+            (self.robot.time_step > 0, "robot.time_step", "a positive number of seconds"),
+        ]
+        for ok, name, accepted in checks:
+            if not ok:
+                raise ConfigError(f"invalid {name}: {_current(self, name)!r}; accepted: {accepted}")
+        return self
+
+
+def _current(cfg: Config, dotted: str) -> Any:
+    obj: Any = cfg
+    for part in dotted.split("/")[0].split("."):
+        obj = getattr(obj, part, None)
+    return obj
+
+
+def _from_dict(cls: type, data: Any, where: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"invalid {where or 'config'}: expected a mapping, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        name = f"{where}.{key}" if where else key
+        if key not in fields:
+            raise ConfigError(f"unknown config key {name!r}; accepted: {', '.join(fields)}")
+        default = getattr(cls(), key)
+        if dataclasses.is_dataclass(default):
+            kwargs[key] = _from_dict(type(default), value, name)
+        elif isinstance(default, tuple):
+            if not isinstance(value, (list, tuple)):
+                raise ConfigError(f"invalid {name}: expected a list, got {value!r}")
+            kwargs[key] = tuple(value)
+        elif isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise ConfigError(f"invalid {name}: expected true or false, got {value!r}")
+            kwargs[key] = value
+        elif isinstance(default, (int, float)) and not isinstance(default, bool):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(f"invalid {name}: expected a number, got {value!r}")
+            if isinstance(default, int) and not float(value).is_integer():
+                raise ConfigError(f"invalid {name}: expected an integer, got {value!r}")
+            if not math.isfinite(value):
+                raise ConfigError(f"invalid {name}: expected a finite number, got {value!r}")
+            kwargs[key] = type(default)(value)
+        elif isinstance(default, str):
+            if not isinstance(value, str):
+                raise ConfigError(f"invalid {name}: expected a string, got {value!r}")
+            kwargs[key] = value
+        else:
+            kwargs[key] = value
+    return cls(**kwargs)

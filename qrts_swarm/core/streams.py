@@ -1,0 +1,18 @@
+"""Random streams derived from (seed, role, index), so that every process of a distributed run
+draws exactly the numbers the in-process engine draws for the same robot or agent."""
+
+from __future__ import annotations
+
+import numpy as np
+
+WORLD = 0  # the world's stream: initial poses, sensor noise and dropout
+AGENT = 1  # one stream per agent: exploration and the far-away search
+
+
+def world_rng(seed: int) -> np.random.Generator:
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, WORLD])))
+
+
+def agent_rng(seed: int, index: int) -> np.random.Generator:
+    """The stream of agent `index` (agent id "a<index>"), the same in every engine."""
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, AGENT, index])))

@@ -1,0 +1,1 @@
+"""engine: the in-process simulation loop that composes the core (all agents in one process)."""

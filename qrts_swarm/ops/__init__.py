@@ -1,0 +1,1 @@
+"""ops: monitor, control, fault injection, experiments, plots, benchmarks, export."""
