@@ -55,10 +55,28 @@ class SensorConfig:
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """Values of the 13 pose cases of Fig. 2/3 (the paper gives none; these are ours, see docs/learning.md)."""
+    """Values of the 13 pose cases of Fig. 2/3 (the paper gives none; these are ours, see docs/learning.md).
+
+    reward = general (inside or outside) + the case value + (cases 3-10) a term in the minimum
+    border distance d seen by the sensors, d capped at distance_cap. Every inside total is >= 0
+    and every outside total <= -1.25, so staying in, centred, is the best long-run behaviour.
+    """
 
     inside: float = 1.0  # general reward for being inside the track
     outside: float = -1.0  # general penalty for being outside
+    middle_clear: float = 1.0  # case 1: centred, nothing ahead within sensors.mid (the best pose)
+    middle_bend: float = 0.8  # case 2: centred, a border ahead within sensors.mid (a bend)
+    towards_border: float = -0.5  # cases 3-4: off-centre, one side border nearer (+ inside_distance_gain * d)
+    at_border: float = -1.0  # case 5: heading straight at a border (+ inside_distance_gain * d)
+    came_out: float = -1.0  # cases 6-7: just came out, the track behind (- outside_distance_gain * d)
+    passing_by: float = -0.5  # case 8: only a side sensor sees the track (- outside_distance_gain * d)
+    heading_in: float = -0.25  # cases 9-10: the track ahead, not behind (- outside_distance_gain * d)
+    lost: float = -2.5  # case 11: no sensor sees the track (the highest penalty)
+    leaving: float = -1.0  # case 12: every sensor sees the track, the nearest border behind
+    entering: float = -0.25  # case 13: every sensor sees the track, the nearest border ahead
+    inside_distance_gain: float = 1.0  # per m of border distance d, added in cases 3-5: farther from the border is better
+    outside_distance_gain: float = 1.0  # per m of border distance d, subtracted in cases 6-10: farther from the track is worse
+    distance_cap: float = 1.0  # m (= sensors.max_range), d beyond counts as this: keeps |r| bounded
 
 
 @dataclass(frozen=True)
@@ -80,6 +98,7 @@ class AvoidanceConfig:
 
     nearby_distance: float = 0.3  # m, another robot this close pauses learning
     goal_distance: float = 0.3  # m, goal ahead along the heading
+    velocity_magnitude_limit: float = 0.15  # m/s, si position controller clip (rps default)
     barrier_gain: float = 150.0  # rps create_unicycle_differential_drive_barrier_certificate_with_boundary
     safety_radius: float = 0.17  # m
     projection_distance: float = 0.05  # m
@@ -97,6 +116,7 @@ class Config:
     track: str = "ellipse"  # a preset name or a path to a JSON track
     seed: int = 0
     aggregation: str = "coordinator"  # coordinator | p2p | independent
+    comm_range: float = 0.0  # m, p2p only: take rows only from peers this close (0 = any distance)
     clock: str = "lockstep"  # lockstep | realtime
     reset: str = "arena"  # where robots start an episode: arena (anywhere) | track (inside it)
     robot: RobotConfig = field(default_factory=RobotConfig)
@@ -130,6 +150,7 @@ class Config:
             (self.aggregation in self.AGGREGATIONS, "aggregation", " | ".join(self.AGGREGATIONS)),
             (self.clock in self.CLOCKS, "clock", " | ".join(self.CLOCKS)),
             (self.reset in self.RESETS, "reset", " | ".join(self.RESETS)),
+            (self.comm_range >= 0, "comm_range", "a distance in metres >= 0 (0 = unlimited)"),
             (0.0 <= lr.alpha <= 1.0, "learning.alpha", "a number in [0, 1]"),
             (0.0 <= lr.gamma < 1.0, "learning.gamma", "a number in [0, 1)"),
             (0.0 <= lr.epsilon <= 1.0, "learning.epsilon", "a number in [0, 1]"),

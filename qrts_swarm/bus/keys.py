@@ -1,0 +1,173 @@
+"""Every key expression of a run, all under `qrts/<run_id>/` (docs/bus.md lists each with its payload).
+
+    keys.tick(run)                 qrts/<run>/tick              world -> all, one per tick
+    keys.act(run, agent)           qrts/<run>/act/<agent>       agent -> world
+    keys.q_rows(run, agent)        qrts/<run>/q/<agent>         agent -> coordinator/peers, one per learning phase per tick
+    keys.qsw(run)                  qrts/<run>/qsw               coordinator -> agents, one per tick
+    keys.qsw_table(run)            qrts/<run>/qsw/table         queryable: the whole Q_sw
+    keys.q_table(run, agent)       qrts/<run>/q/<agent>/table   queryable: an agent's whole Q_i
+    keys.alive(run, role, id)      qrts/<run>/alive/<role>/<id> liveliness token
+    keys.metrics(run, role, id)    qrts/<run>/metrics/<role>/<id>
+    keys.ctl(run, target)          qrts/<run>/ctl/req/<target>  control directive (target: node id or "all")
+    keys.ctl_reply(run, request)   qrts/<run>/ctl/reply/<request_id>
+    keys.fault(run)                qrts/<run>/fault/req         fault directive
+    keys.fault_reply(run, request) qrts/<run>/fault/reply/<request_id>
+
+The `*_all` functions give the wildcard expressions a subscriber uses. Ids (run ids, node ids,
+request ids) match `[A-Za-z0-9_-]{1,64}`; anything else raises `BadKey` with one line.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+PREFIX = "qrts"
+ROLES = ("world", "agent", "coordinator", "launcher", "monitor", "router")
+ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
+ALL_TARGETS = "all"  # ctl target meaning every node
+
+
+class BadKey(ValueError):
+    """An id or role that cannot be part of a key; the message says what is accepted."""
+
+
+def check_id(value: str, what: str = "node id") -> str:
+    """Return `value` if it is a valid id, else raise `BadKey` naming it."""
+    if not isinstance(value, str) or not ID_PATTERN.fullmatch(value):
+        raise BadKey(f"invalid {what} {value!r}: use 1-64 characters from A-Z a-z 0-9 _ -")
+    return value
+
+
+def check_role(role: str) -> str:
+    if role not in ROLES:
+        raise BadKey(f"invalid role {role!r}: use one of {', '.join(ROLES)}")
+    return role
+
+
+def root(run_id: str) -> str:
+    return f"{PREFIX}/{check_id(run_id, 'run id')}"
+
+
+def everything(run_id: str) -> str:
+    """Every key of the run (a monitor's subscription)."""
+    return f"{root(run_id)}/**"
+
+
+def tick(run_id: str) -> str:
+    return f"{root(run_id)}/tick"
+
+
+def act(run_id: str, agent: str) -> str:
+    return f"{root(run_id)}/act/{check_id(agent, 'agent id')}"
+
+
+def act_all(run_id: str) -> str:
+    return f"{root(run_id)}/act/*"
+
+
+def q_rows(run_id: str, agent: str) -> str:
+    return f"{root(run_id)}/q/{check_id(agent, 'agent id')}"
+
+
+def q_rows_all(run_id: str) -> str:
+    """Every agent's row messages; `*` is one chunk, so `q/<agent>/table` is not matched."""
+    return f"{root(run_id)}/q/*"
+
+
+def q_table(run_id: str, agent: str) -> str:
+    return f"{root(run_id)}/q/{check_id(agent, 'agent id')}/table"
+
+
+def q_table_all(run_id: str) -> str:
+    return f"{root(run_id)}/q/*/table"
+
+
+def qsw(run_id: str) -> str:
+    return f"{root(run_id)}/qsw"
+
+
+def qsw_table(run_id: str) -> str:
+    return f"{root(run_id)}/qsw/table"
+
+
+def alive(run_id: str, role: str, node_id: str) -> str:
+    return f"{root(run_id)}/alive/{check_role(role)}/{check_id(node_id)}"
+
+
+def alive_all(run_id: str, role: str | None = None) -> str:
+    if role is None:
+        return f"{root(run_id)}/alive/**"
+    return f"{root(run_id)}/alive/{check_role(role)}/*"
+
+
+def metrics(run_id: str, role: str, node_id: str) -> str:
+    return f"{root(run_id)}/metrics/{check_role(role)}/{check_id(node_id)}"
+
+
+def metrics_all(run_id: str) -> str:
+    return f"{root(run_id)}/metrics/**"
+
+
+def ctl(run_id: str, target: str) -> str:
+    return f"{root(run_id)}/ctl/req/{check_id(target, 'ctl target')}"
+
+
+def ctl_all(run_id: str) -> str:
+    """Every directive (a node filters on target == its id or "all")."""
+    return f"{root(run_id)}/ctl/req/*"
+
+
+def ctl_reply(run_id: str, request_id: str) -> str:
+    return f"{root(run_id)}/ctl/reply/{check_id(request_id, 'request id')}"
+
+
+def fault(run_id: str) -> str:
+    return f"{root(run_id)}/fault/req"
+
+
+def fault_reply(run_id: str, request_id: str) -> str:
+    return f"{root(run_id)}/fault/reply/{check_id(request_id, 'request id')}"
+
+
+@dataclass(frozen=True)
+class ParsedKey:
+    """What a concrete key names: the run, the channel (tick, act, q, q_table, qsw, qsw_table, alive,
+    metrics, ctl, ctl_reply, fault, fault_reply), and the node id / role / request id it carries."""
+
+    run_id: str
+    channel: str
+    node_id: str | None = None
+    role: str | None = None
+
+
+_PARSERS: tuple[tuple[re.Pattern[str], str], ...] = tuple(
+    (re.compile(rf"^{PREFIX}/(?P<run>[A-Za-z0-9_-]{{1,64}})/{pattern}$"), channel)
+    for pattern, channel in (
+        (r"tick", "tick"),
+        (r"act/(?P<id>[A-Za-z0-9_-]{1,64})", "act"),
+        (r"q/(?P<id>[A-Za-z0-9_-]{1,64})", "q"),
+        (r"q/(?P<id>[A-Za-z0-9_-]{1,64})/table", "q_table"),
+        (r"qsw", "qsw"),
+        (r"qsw/table", "qsw_table"),
+        (r"alive/(?P<role>[a-z]+)/(?P<id>[A-Za-z0-9_-]{1,64})", "alive"),
+        (r"metrics/(?P<role>[a-z]+)/(?P<id>[A-Za-z0-9_-]{1,64})", "metrics"),
+        (r"ctl/req/(?P<id>[A-Za-z0-9_-]{1,64})", "ctl"),
+        (r"ctl/reply/(?P<id>[A-Za-z0-9_-]{1,64})", "ctl_reply"),
+        (r"fault/req", "fault"),
+        (r"fault/reply/(?P<id>[A-Za-z0-9_-]{1,64})", "fault_reply"),
+    )
+)
+
+
+def parse(key: str) -> ParsedKey:
+    """Split a concrete key into its parts; raise `BadKey` if it is not one of the run's keys."""
+    for pattern, channel in _PARSERS:
+        match = pattern.match(str(key))
+        if match:
+            groups = match.groupdict()
+            role = groups.get("role")
+            if role is not None and role not in ROLES:
+                break
+            return ParsedKey(groups["run"], channel, groups.get("id"), role)
+    raise BadKey(f"not a qrts-swarm key: {key!r}; keys look like {PREFIX}/<run_id>/tick (see docs/bus.md)")

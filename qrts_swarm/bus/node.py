@@ -1,0 +1,387 @@
+"""`Bus`: one node's use of one Zenoh session — token, validated pub/sub, queries, counters, fault hook.
+
+    with Bus.open(opts, run_id, "agent", "a0", q_bound=q_bound(1.0, 0.8)) as bus:
+        ticks = bus.inbox(keys.tick(run_id), "tick")             # validated messages, in a queue
+        bus.serve(keys.q_table(run_id, "a0"), "table", lambda: {"tick": t, "owner": "a0", "q": q})
+        while running:
+            item = ticks.get(timeout=1.0)                       # (key, message) or None
+            ...
+            bus.put(keys.act(run_id, "a0"), "act", tick=t, agent="a0", action=2)
+
+Incoming payloads are decoded and validated in Zenoh's thread; a rejected one is counted by reason
+(`stats()["rejected"]`) and logged at most once per `LOG_EVERY_S` per reason, never raised, so a bad
+sender cannot stop a node. A handler's own exception is counted as `handler_errors` and logged.
+
+Fault hook: `set_fault("out"|"in", drop_rate=, delay_s=, peer=)` drops (seeded rng) or delays
+(a timer thread, order kept) messages. "out" applies to everything this node puts; "in" looks up the
+sender by the key's node id (e.g. `q/a3` -> "a3"), then the channel name ("tick", "qsw", ...), then "*".
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import logging
+import queue
+import random
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import zenoh
+
+from qrts_swarm.bus import keys
+from qrts_swarm.bus.codec import Rejected, decode, encode
+from qrts_swarm.bus.session import SessionOptions, open_session
+
+log = logging.getLogger("qrts_swarm.bus")
+LOG_EVERY_S = 5.0
+# Kinds that carry the lockstep barrier must not be dropped by Zenoh under load: block instead.
+_BEST_EFFORT_KINDS = frozenset({"metrics"})
+
+Handler = Callable[[str, dict[str, Any]], None]
+
+
+@dataclass
+class LinkFault:
+    """Fault applied to one direction (and, for "in", one sender): drop probability and added delay."""
+
+    drop_rate: float = 0.0
+    delay_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.drop_rate <= 1.0:
+            raise ValueError(f"drop_rate {self.drop_rate!r}: use a probability in [0, 1]")
+        if not 0.0 <= self.delay_s <= 60.0:
+            raise ValueError(f"delay_s {self.delay_s!r}: use seconds in [0, 60]")
+
+
+class Inbox:
+    """A queue of validated (key, message) pairs, filled from Zenoh's thread, read by the node's loop."""
+
+    def __init__(self, maxsize: int = 0):
+        self._queue: queue.Queue[tuple[str, dict[str, Any]]] = queue.Queue(maxsize)
+
+    def __call__(self, key: str, message: dict[str, Any]) -> None:
+        self._queue.put((key, message))
+
+    def get(self, timeout: float) -> tuple[str, dict[str, Any]] | None:
+        """The next message, or None after `timeout` seconds."""
+        try:
+            return self._queue.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def drain(self) -> list[tuple[str, dict[str, Any]]]:
+        """Every message waiting now, without blocking."""
+        items = []
+        while True:
+            try:
+                items.append(self._queue.get_nowait())
+            except queue.Empty:
+                return items
+
+    def __len__(self) -> int:
+        return self._queue.qsize()
+
+
+class _Delayer:
+    """Runs callables after a delay on one thread (so delayed messages keep their order)."""
+
+    def __init__(self) -> None:
+        self._heap: list[tuple[float, int, Callable[[], None]]] = []
+        self._seq = itertools.count()
+        self._cond = threading.Condition()
+        self._stopped = False
+        self._thread: threading.Thread | None = None
+
+    def schedule(self, delay_s: float, fn: Callable[[], None]) -> None:
+        with self._cond:
+            if self._stopped:
+                return
+            heapq.heappush(self._heap, (time.monotonic() + delay_s, next(self._seq), fn))
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="qrts-bus-delay", daemon=True)
+                self._thread.start()
+            self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._stopped and (not self._heap or self._heap[0][0] > time.monotonic()):
+                    wait = self._heap[0][0] - time.monotonic() if self._heap else 1.0
+                    self._cond.wait(timeout=max(0.0, min(wait, 1.0)))
+                if self._stopped:
+                    return
+                _, _, fn = heapq.heappop(self._heap)
+            try:
+                fn()
+            except Exception:  # a delayed put on a closing session must not kill the thread
+                log.exception("delayed bus operation failed")
+
+    def stop(self) -> None:
+        with self._cond:
+            self._stopped = True
+            self._heap.clear()
+            self._cond.notify()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+
+
+class Bus:
+    """One node (run_id, role, node_id) on one Zenoh session; owns the session and closes it."""
+
+    def __init__(self, session: zenoh.Session, run_id: str, role: str, node_id: str, *,
+                 q_bound: float | None = None, token: bool = True, seed: int = 0):
+        self.run_id = keys.check_id(run_id, "run id")
+        self.role = keys.check_role(role)
+        self.node_id = keys.check_id(node_id)
+        self.session = session
+        self.q_bound = q_bound
+        self._lock = threading.Lock()
+        self._counts: dict[str, dict[str, list[int]]] = {"in": defaultdict(lambda: [0, 0]),
+                                                          "out": defaultdict(lambda: [0, 0])}
+        self._rejected: dict[str, int] = defaultdict(int)
+        self._dropped = {"in": 0, "out": 0}
+        self._delayed = {"in": 0, "out": 0}
+        self._handler_errors = 0
+        self._last_log: dict[str, float] = {}
+        self._faults: dict[str, dict[str, LinkFault]] = {"in": {}, "out": {}}
+        self._rng = random.Random(seed)
+        self._delayer = _Delayer()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._declared: list[Any] = []  # subscribers and queryables, kept alive until close
+        self._closed = False
+        self.token = session.liveliness().declare_token(keys.alive(run_id, role, node_id)) if token else None
+
+    @classmethod
+    def open(cls, opts: SessionOptions, run_id: str, role: str, node_id: str, **kwargs: Any) -> "Bus":
+        """Open a session with `opts` and wrap it (ids are checked before the session opens)."""
+        keys.check_id(run_id, "run id"), keys.check_role(role), keys.check_id(node_id)
+        session = open_session(opts)
+        try:
+            return cls(session, run_id, role, node_id, **kwargs)
+        except BaseException:
+            session.close()
+            raise
+
+    # -- sending -------------------------------------------------------------------------------
+
+    def publisher(self, key: str) -> zenoh.Publisher:
+        """Declare (once) a publisher for `key`; later `put`s on that key go through it."""
+        if key not in self._publishers:
+            self._publishers[key] = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+        return self._publishers[key]
+
+    def put(self, key: str, kind: str, **fields: Any) -> bool:
+        """Encode (validating) and publish; False if the fault hook dropped it."""
+        payload = encode(kind, **fields)
+        fault = self._fault_for("out", self.node_id)
+        if fault is not None and fault.drop_rate and self._draw() < fault.drop_rate:
+            self._bump_fault(self._dropped, "out")
+            return False
+        if fault is not None and fault.delay_s > 0:
+            self._bump_fault(self._delayed, "out")
+            self._delayer.schedule(fault.delay_s, lambda: self._send(key, kind, payload))
+        else:
+            self._send(key, kind, payload)
+        return True
+
+    def _send(self, key: str, kind: str, payload: bytes) -> None:
+        if self._closed:
+            return
+        publisher = self._publishers.get(key)
+        if publisher is not None:
+            publisher.put(payload)
+        elif kind in _BEST_EFFORT_KINDS:
+            self.session.put(key, payload, congestion_control=zenoh.CongestionControl.DROP)
+        else:
+            self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+        self._count("out", kind, len(payload))
+
+    # -- receiving -----------------------------------------------------------------------------
+
+    def subscribe(self, key_expr: str, kind: str | None, handler: Handler) -> zenoh.Subscriber:
+        """Call `handler(key, message)` (in Zenoh's thread) for every valid `kind` payload on `key_expr`
+        (kind None: any known kind, e.g. a monitor on `keys.everything(run)`)."""
+        subscriber = self.session.declare_subscriber(
+            key_expr, lambda sample: self._on_sample(kind, handler, sample))
+        self._declared.append(subscriber)
+        return subscriber
+
+    def inbox(self, key_expr: str, kind: str | None, maxsize: int = 0) -> Inbox:
+        """Subscribe into a queue the node's main loop reads (`inbox.get(timeout)`)."""
+        box = Inbox(maxsize)
+        self.subscribe(key_expr, kind, box)
+        return box
+
+    def _on_sample(self, kind: str | None, handler: Handler, sample: zenoh.Sample) -> None:
+        if self._closed or sample.kind != zenoh.SampleKind.PUT:
+            return
+        key = str(sample.key_expr)
+        payload = sample.payload.to_bytes()
+        fault = self._fault_for("in", *self._senders(key))
+        if fault is not None and fault.drop_rate and self._draw() < fault.drop_rate:
+            self._bump_fault(self._dropped, "in")
+            return
+        if fault is not None and fault.delay_s > 0:
+            self._bump_fault(self._delayed, "in")
+            self._delayer.schedule(fault.delay_s, lambda: self._deliver(kind, handler, key, payload))
+        else:
+            self._deliver(kind, handler, key, payload)
+
+    def _deliver(self, kind: str | None, handler: Handler, key: str, payload: bytes) -> None:
+        message = self._decode(kind, key, payload)
+        if message is None:
+            return
+        try:
+            handler(key, message)
+        except Exception:  # never into Zenoh's thread: count, log, keep running
+            with self._lock:
+                self._handler_errors += 1
+            if self._should_log("handler_error"):
+                log.exception("%s/%s: handler for %s on %s failed", self.role, self.node_id, kind, key)
+
+    def _decode(self, kind: str | None, key: str, payload: bytes) -> dict[str, Any] | None:
+        try:
+            message = decode(kind, payload, key_id=_key_id(key), q_bound=self.q_bound)
+        except Rejected as exc:
+            with self._lock:
+                self._rejected[exc.reason] += 1
+            if self._should_log(exc.reason):
+                log.warning("%s/%s rejected a %s payload on %s: %s (%d so far)", self.role, self.node_id,
+                            kind, key, exc, self._rejected[exc.reason])
+            return None
+        self._count("in", message["kind"], len(payload))
+        return message
+
+    # -- queries -------------------------------------------------------------------------------
+
+    def serve(self, key: str, kind: str, provide: Callable[[], dict[str, Any]]) -> zenoh.Queryable:
+        """Answer every query on `key` with `encode(kind, **provide())` (e.g. a whole table)."""
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                payload = encode(kind, **provide())
+            except Exception as exc:
+                log.exception("%s/%s: cannot answer query on %s", self.role, self.node_id, key)
+                query.reply_err(str(exc).encode())
+                return
+            query.reply(key, payload)
+            self._count("out", kind, len(payload))
+
+        queryable = self.session.declare_queryable(key, on_query)
+        self._declared.append(queryable)
+        return queryable
+
+    def get(self, selector: str, kind: str, timeout: float = 1.0) -> list[tuple[str, dict[str, Any]]]:
+        """Query `selector`; every valid reply as (key, message). Waits at most `timeout` seconds
+        (a hung queryable stalls a get until then); no consolidation, so every replier is heard."""
+        replies = self.session.get(selector, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout)
+        results = []
+        for reply in replies:
+            sample = reply.ok
+            if sample is None:
+                with self._lock:
+                    self._rejected["reply_error"] += 1
+                continue
+            key = str(sample.key_expr)
+            message = self._decode(kind, key, sample.payload.to_bytes())
+            if message is not None:
+                results.append((key, message))
+        return results
+
+    # -- faults, counters, lifetime ------------------------------------------------------------
+
+    def set_fault(self, direction: str, drop_rate: float = 0.0, delay_s: float = 0.0, peer: str = "*") -> None:
+        """Drop/delay messages: direction "out" (all this node sends) or "in" (from `peer`: a node id,
+        a channel name such as "tick", or "*"). drop_rate=0 and delay_s=0 heals that entry."""
+        if direction not in self._faults:
+            raise ValueError(f"direction {direction!r}: use 'in' or 'out'")
+        fault = LinkFault(drop_rate, delay_s)
+        with self._lock:
+            if fault.drop_rate == 0 and fault.delay_s == 0:
+                self._faults[direction].pop(peer, None)
+            else:
+                self._faults[direction][peer] = fault
+
+    def clear_faults(self) -> None:
+        with self._lock:
+            self._faults["in"].clear()
+            self._faults["out"].clear()
+
+    def stats(self) -> dict[str, Any]:
+        """Counters as plain JSON data: messages/bytes per kind in and out, rejections by reason, faults."""
+        with self._lock:
+            return {
+                "node": {"run_id": self.run_id, "role": self.role, "id": self.node_id},
+                "in": {k: {"messages": n, "bytes": b} for k, (n, b) in sorted(self._counts["in"].items())},
+                "out": {k: {"messages": n, "bytes": b} for k, (n, b) in sorted(self._counts["out"].items())},
+                "rejected": dict(sorted(self._rejected.items())),
+                "dropped": dict(self._dropped),
+                "delayed": dict(self._delayed),
+                "handler_errors": self._handler_errors,
+            }
+
+    def close(self) -> None:
+        """Stop the delay thread and close the session (undeclares the token and everything else)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._delayer.stop()
+        self.session.close()
+
+    def __enter__(self) -> "Bus":
+        return self
+
+    def __exit__(self, *_exc: Any) -> None:
+        self.close()
+
+    def _count(self, direction: str, kind: str, size: int) -> None:
+        with self._lock:
+            entry = self._counts[direction][kind]
+            entry[0] += 1
+            entry[1] += size
+
+    def _bump_fault(self, table: dict[str, int], direction: str) -> None:
+        with self._lock:
+            table[direction] += 1
+
+    def _draw(self) -> float:
+        with self._lock:
+            return self._rng.random()
+
+    def _fault_for(self, direction: str, *senders: str) -> LinkFault | None:
+        table = self._faults[direction]
+        if not table:
+            return None
+        for sender in (*senders, "*"):
+            if sender in table:
+                return table[sender]
+        return None
+
+    @staticmethod
+    def _senders(key: str) -> tuple[str, ...]:
+        try:
+            parsed = keys.parse(key)
+        except keys.BadKey:
+            return ()
+        return tuple(s for s in (parsed.node_id, parsed.channel) if s)
+
+    def _should_log(self, reason: str) -> bool:
+        now = time.monotonic()
+        with self._lock:
+            if now - self._last_log.get(reason, -LOG_EVERY_S) < LOG_EVERY_S:
+                return False
+            self._last_log[reason] = now
+            return True
+
+
+def _key_id(key: str) -> str | None:
+    """The node/request id a key carries (checked against the payload's id field), if any."""
+    try:
+        return keys.parse(key).node_id
+    except keys.BadKey:
+        return None

@@ -1,0 +1,232 @@
+"""One way to open a Zenoh session, shared by every entry point (world, agent, coordinator, router, tools).
+
+    opts = SessionOptions(mode="peer", listen=[loopback_endpoint(free_port())])
+    session = open_session(opts)          # always pair with session.close() (or use `with`)
+
+CLI commands reuse the same options with the `add_click_options` decorator:
+
+    @click.command()
+    @add_click_options
+    def agent(session_options: SessionOptions, ...): ...
+
+Options (and what they map to in the Zenoh config; the same in every node):
+    --mode peer|client|router        mode                        (default peer)
+    --connect ENDPOINT (repeatable)  connect/endpoints
+    --listen ENDPOINT (repeatable)   listen/endpoints            (default: none; a router gets tcp/127.0.0.1:7447)
+    --zenoh-config FILE              a JSON5 Zenoh config used as the base; the options above override it
+    --lease-ms MS                    transport/link/tx/lease     (default 1000: a SIGSTOPped peer is dropped in ~1 s)
+
+Multicast scouting is off unless the config file turns it on (it costs 500 ms per open and floods
+the LAN). Endpoints are `<proto>/<host>:<port>`; the loopback convention is `tcp/127.0.0.1:<port>`.
+Every failure to open raises `BusError` with one line naming the option and the fix.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import re
+import signal
+import socket
+import threading
+from dataclasses import dataclass, field
+from typing import Callable
+
+import zenoh
+
+MODES = ("peer", "client", "router")
+DEFAULT_LEASE_MS = 1000
+DEFAULT_ROUTER_PORT = 7447
+# Zenoh sends keep-alives lease/KEEP_ALIVE times per lease: 4 per second with the 1 s lease.
+KEEP_ALIVE_PER_LEASE = 4
+_IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+_HOSTNAME = re.compile(r"^[A-Za-z0-9]([A-Za-z0-9.-]{0,252})$")
+
+
+class BusError(RuntimeError):
+    """The bus cannot be set up; the message is one line naming the option and the fix."""
+
+
+@dataclass
+class SessionOptions:
+    """How a node joins the bus. See the module docstring for the option <-> config mapping."""
+
+    mode: str = "peer"
+    connect: list[str] = field(default_factory=list)
+    listen: list[str] = field(default_factory=list)
+    config_file: str | None = None
+    lease_ms: int = DEFAULT_LEASE_MS
+
+    def validate(self) -> "SessionOptions":
+        """Check every option; raise `BusError` naming the first bad one."""
+        if self.mode not in MODES:
+            raise BusError(f"--mode {self.mode!r}: not a Zenoh mode; use one of {', '.join(MODES)}")
+        if not isinstance(self.lease_ms, int) or not 100 <= self.lease_ms <= 600_000:
+            raise BusError(f"--lease-ms {self.lease_ms!r}: use an integer number of milliseconds from 100 to 600000")
+        for endpoint in self.connect:
+            check_endpoint(endpoint, "--connect", allow_port_zero=False)
+        for endpoint in self.listen:
+            check_endpoint(endpoint, "--listen", allow_port_zero=True)
+        if self.mode == "client" and not self.connect:
+            raise BusError("--mode client needs at least one --connect ENDPOINT (a router or peer), e.g. tcp/127.0.0.1:7447")
+        return self
+
+
+def loopback_endpoint(port: int) -> str:
+    """The project's loopback endpoint convention: `tcp/127.0.0.1:<port>`."""
+    return f"tcp/127.0.0.1:{int(port)}"
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (bind port 0 and release it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def check_endpoint(endpoint: str, option: str = "--connect", *, allow_port_zero: bool = True) -> str:
+    """Validate `<proto>/<host>:<port>` for IP protocols (Zenoh accepts some bad ones on connect silently)."""
+    example = "e.g. tcp/127.0.0.1:7447"
+    if not isinstance(endpoint, str) or "/" not in endpoint:
+        raise BusError(f"{option} {endpoint!r}: not an endpoint; write <proto>/<host>:<port>, {example}")
+    proto, _, address = endpoint.partition("/")
+    address = address.split("?", 1)[0].split("#", 1)[0]  # drop Zenoh metadata/config suffixes
+    if proto not in _IP_PROTOCOLS:
+        return endpoint  # unixsock-stream/..., serial/...: left to Zenoh
+    host, sep, port_text = address.rpartition(":")
+    if not sep or not port_text.isdigit():
+        raise BusError(f"{option} {endpoint!r}: missing or non-numeric port; write {proto}/<host>:<port>, {example}")
+    port = int(port_text)
+    if not (0 if allow_port_zero else 1) <= port <= 65535:
+        raise BusError(f"{option} {endpoint!r}: port {port} out of range; use 1..65535 ({example})")
+    bare = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    try:
+        ipaddress.ip_address(bare)
+    except ValueError:
+        if not _HOSTNAME.match(bare) or bare.replace(".", "").isdigit():
+            raise BusError(f"{option} {endpoint!r}: {host!r} is not an IP address or host name ({example})") from None
+    return endpoint
+
+
+def build_config(opts: SessionOptions) -> zenoh.Config:
+    """The Zenoh config for `opts`: the config file (if any) as base, then the options on top."""
+    opts.validate()
+    if opts.config_file:
+        try:
+            config = zenoh.Config.from_file(opts.config_file)
+        except zenoh.ZError as exc:
+            raise BusError(f"--zenoh-config {opts.config_file!r}: cannot be read as a Zenoh JSON5 config: "
+                           f"{_first_line(exc)}; fix the file or drop the option") from None
+    else:
+        config = zenoh.Config()
+    listen = list(opts.listen)
+    if opts.mode == "router" and not listen:
+        listen = [loopback_endpoint(DEFAULT_ROUTER_PORT)]
+    config.insert_json5("mode", json.dumps(opts.mode))
+    config.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+    # An empty list overrides Zenoh's default of listening on every interface (tcp/[::]:0).
+    config.insert_json5("listen/endpoints", json.dumps(listen))
+    if _config_value(config, "scouting/multicast/enabled") is None:
+        config.insert_json5("scouting/multicast/enabled", "false")
+    multicast = _config_value(config, "scouting/multicast/enabled")
+    if not opts.connect and not multicast and _config_value(config, "scouting/delay") is None:
+        # Nothing to wait for: open would sleep scouting/delay (500 ms). With --connect the delay is kept:
+        # open then returns once the endpoint is connected (~3 ms), so the first put is not lost.
+        config.insert_json5("scouting/delay", "0")
+    config.insert_json5("transport/link/tx/lease", str(opts.lease_ms))
+    config.insert_json5("transport/link/tx/keep_alive", str(KEEP_ALIVE_PER_LEASE))
+    return config
+
+
+def open_session(opts: SessionOptions) -> zenoh.Session:
+    """Open a session for `opts`; the caller must `close()` it (a callback process that doesn't, hangs)."""
+    config = build_config(opts)
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        raise BusError(_explain_open_error(opts, exc)) from None
+
+
+def run_router(opts: SessionOptions, stop: threading.Event | None = None,
+               on_ready: Callable[[zenoh.Session], None] | None = None) -> None:
+    """Run a Zenoh router in this process until `stop` is set or SIGINT/SIGTERM arrives; always closes.
+
+    The router listens on `opts.listen` (default tcp/127.0.0.1:7447) and connects to `opts.connect`
+    (other machines' routers). `on_ready(session)` runs once the router is up (print the endpoint there).
+    """
+    opts = SessionOptions(mode="router", connect=list(opts.connect), listen=list(opts.listen),
+                          config_file=opts.config_file, lease_ms=opts.lease_ms)
+    stop = stop or threading.Event()
+    previous: dict[int, object] = {}
+    if threading.current_thread() is threading.main_thread():
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            previous[signum] = signal.signal(signum, lambda *_: stop.set())
+    session = open_session(opts)
+    try:
+        if on_ready is not None:
+            on_ready(session)
+        while not stop.wait(0.25):  # the router works in Zenoh's threads; we only wait to be told to stop
+            pass
+    finally:
+        session.close()
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+def add_click_options(command: Callable) -> Callable:
+    """Click decorator adding --mode/--connect/--listen/--zenoh-config/--lease-ms.
+
+    The command receives one `session_options: SessionOptions` argument instead of the five options.
+    Bad values exit with click's usage error (exit code 2) naming the option.
+    """
+    import functools
+
+    import click
+
+    @functools.wraps(command)
+    def wrapper(*args, mode, connect, listen, zenoh_config, lease_ms, **kwargs):
+        opts = SessionOptions(mode=mode, connect=list(connect), listen=list(listen),
+                              config_file=zenoh_config, lease_ms=lease_ms)
+        try:
+            opts.validate()
+        except BusError as exc:
+            raise click.UsageError(str(exc)) from None
+        return command(*args, session_options=opts, **kwargs)
+
+    decorators = [
+        click.option("--mode", type=click.Choice(MODES), default="peer", show_default=True,
+                     help="Zenoh mode of this process."),
+        click.option("--connect", "-e", multiple=True, metavar="ENDPOINT",
+                     help="Endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)."),
+        click.option("--listen", "-l", multiple=True, metavar="ENDPOINT",
+                     help="Endpoint to listen on, e.g. tcp/127.0.0.1:0 (repeatable; default none, router: tcp/127.0.0.1:7447)."),
+        click.option("--zenoh-config", type=click.Path(exists=True, dir_okay=False), default=None,
+                     help="Zenoh JSON5 config file used as the base; the options above override it."),
+        click.option("--lease-ms", type=click.IntRange(100, 600_000), default=DEFAULT_LEASE_MS, show_default=True,
+                     help="Zenoh link lease: a hung peer is dropped after this long."),
+    ]
+    for decorator in reversed(decorators):
+        wrapper = decorator(wrapper)
+    return wrapper
+
+
+def _config_value(config: zenoh.Config, key: str) -> object:
+    """A config entry as Python data (zenoh 1.10 `get_json` returns JSON text; null = unset)."""
+    return json.loads(config.get_json(key))
+
+
+def _first_line(exc: BaseException) -> str:
+    """Zenoh errors end with ' at /path/to/source.rs:NN.' and may span lines; keep the useful part."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return re.sub(r" at /\S+\.rs:\d+\.?", "", text).strip()
+
+
+def _explain_open_error(opts: SessionOptions, exc: zenoh.ZError) -> str:
+    text = str(exc)
+    if "Address already in use" in text or "listener bound to" in text:
+        bad = next((ep for ep in opts.listen if ep in text), ", ".join(opts.listen) or "tcp/127.0.0.1:7447")
+        return f"--listen {bad}: cannot listen there (port in use?); pick a free port or stop the process using it"
+    if "Unable to connect" in text:
+        return (f"--connect {', '.join(opts.connect)}: nothing answers (mode={opts.mode} needs a reachable "
+                f"router or peer); start it first or fix the address")
+    return f"cannot open a Zenoh session (mode={opts.mode}): {_first_line(exc)}"

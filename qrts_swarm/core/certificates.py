@@ -1,0 +1,468 @@
+"""The Robotarium's barrier certificates (rps names, arguments, defaults and shapes), solved with OSQP.
+
+Each factory returns a callable with rps's call signature; switching an rps script means only
+switching its imports (see qrts_swarm.robotarium):
+
+    si_barrier_cert = create_single_integrator_barrier_certificate_with_boundary()
+    dxi = si_barrier_cert(dxi, x[:2])                       # (2, N) m/s, (2, N) m -> (2, N) m/s
+    uni_barrier_cert = create_unicycle_differential_drive_barrier_certificate_with_boundary()
+    dxu = uni_barrier_cert(dxu, x)                          # (2, N) [v; w], (3, N) poses -> (2, N)
+
+Every certificate is the quadratic program (DESIGN.md §2)
+
+    min  sum_k (u_k - u_hat_k)^T W (u_k - u_hat_k)       u_k: robot k's 2 decision variables
+    s.t. one collision row per pair i < j (and per robot-obstacle point): a . u <= b,
+         b = gain * h^3 with h = |e|^2 - R^2, e = p_i - p_j (the robust certificate subtracts the
+         worst case of the wheel disturbance box); four boundary rows per robot (with_boundary);
+         |u| <= wheel limit (robust certificate only).
+
+How it is solved (and why it is fast):
+- the rows are assembled with numpy over all pairs at once (np.triu_indices), never a Python loop;
+- the sparsity pattern is fixed per robot count (every pair always present), so one OSQP solver
+  per robot count is set up once and afterwards only updated (Ax, q, l, u) and warm-started;
+- if u_hat already satisfies every row it IS the optimum (the objective is zero there), so it is
+  returned unchanged without a solve: the common case when robots are apart;
+- collision rows are divided by their norm (same feasible set), so the solver tolerance and the
+  slack are in units of the decision variable (m/s, or rad/s of a wheel);
+- when the QP is infeasible (the robust certificate with disturbance 5 can be: a row of robots
+  ~0.29 m apart, DESIGN.md §2), it is solved again with a slack s >= 0 on every collision row and a
+  heavy penalty on s^2 (always feasible); only if that fails too are zero velocities returned.
+Nothing raises during a run; each callable counts outcomes in `.stats` (a CertificateStats).
+
+Answers are exact optima (polished; constraint violation ~1e-8 m/s); rps's cvxopt stops at reltol 1e-2, so the vectors
+differ from rps by ~1e-2 while our objective is never worse and every row holds.
+Differences from rps: inputs are not modified (rps clips dxi in place); the unicycle
+certificates pass magnitude_limit on to the single-integrator one (rps drops it, same default);
+the robust certificate has no robot-count cap (max_num_robots and max_num_obstacle_points are
+accepted for rps compatibility and ignored) and computes obstacle rows from each obstacle's own
+distance (rps reuses a stale variable there).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from qrts_swarm.core.controllers import create_si_to_uni_mapping, create_uni_to_si_dynamics, limit_magnitude
+
+ARENA = np.array([-1.6, 1.6, -1.0, 1.0])  # x_min, x_max, y_min, y_max (m), rps's boundary_points
+
+# ADMM to 1e-5, then polishing (an exact solve on the detected active set): measured violation
+# <= ~1e-8 (normalised rows), the same optimum as eps 1e-9, and 25% faster than eps 1e-7.
+OSQP_SETTINGS = dict(eps_abs=1e-5, eps_rel=1e-5, polishing=True, warm_starting=True, verbose=False,
+                     max_iter=20000)
+# If polishing fails, the ADMM iterations continue (warm) to this tolerance instead.
+TIGHT_TOLERANCE = dict(eps_abs=1e-8, eps_rel=1e-8)
+_POLISH_SUCCEEDED = 1
+# Cost of one unit of slack squared, relative to the cost of changing a command by one unit squared.
+SLACK_WEIGHT = 1e4
+
+_SOLVED = osqp.SolverStatus.OSQP_SOLVED
+# +y, -y, +x, -x: rps's order of the four boundary rows of each robot
+_BOUNDARY_DIRECTIONS = np.array([[0.0, 1.0], [0.0, -1.0], [1.0, 0.0], [-1.0, 0.0]])
+
+
+@dataclass
+class CertificateStats:
+    """Outcome counts of one certificate callable (calls = skipped_feasible + solved + slack_used + failed)."""
+
+    calls: int = 0
+    solved: int = 0  # QP solved to optimality
+    skipped_feasible: int = 0  # the nominal input already satisfied every row: returned unchanged
+    slack_used: int = 0  # the QP was infeasible (or unsolved); the slack QP answered
+    failed: int = 0  # both failed: zero velocities returned
+
+    def to_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+
+# ---------------------------------------------------------------------------------------------
+# Constraint rows (shared by every certificate)
+
+def _distance_gradient(offsets: np.ndarray, input_maps: np.ndarray | None) -> np.ndarray:
+    """d|e|^2/du for each row: 2 e^T G, (P, 2). offsets e (2, P); input_maps G (P, 2, 2) maps a robot's
+    decision variable to its point's velocity (None: the variable is the point's velocity)."""
+    gradient = 2.0 * offsets.T
+    if input_maps is None:
+        return gradient
+    return np.einsum("pk,pkl->pl", gradient, input_maps)
+
+
+def _barrier_bound(offsets: np.ndarray, barrier_gain: float, safety_radius: float) -> np.ndarray:
+    """gain * h^3 with h = |e|^2 - R^2 for offsets e (2, P): the allowed rate of approach, (P,)."""
+    h = np.einsum("kp,kp->p", offsets, offsets) - safety_radius**2
+    return barrier_gain * h**3
+
+
+def _pair_rows(points: np.ndarray, input_maps: np.ndarray | None, barrier_gain: float,
+               safety_radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rows -dh/dt <= gain h^3 for every pair i < j (rps's order) of points (2, N).
+
+    Returns coefficients (P, 4) on [u_i, u_j] and bounds (P,), P = N(N-1)/2.
+    """
+    first, second = np.triu_indices(points.shape[1], 1)
+    offsets = points[:, first] - points[:, second]
+    maps_first = None if input_maps is None else input_maps[first]
+    maps_second = None if input_maps is None else input_maps[second]
+    coefficients = np.hstack((-_distance_gradient(offsets, maps_first), _distance_gradient(offsets, maps_second)))
+    return coefficients, _barrier_bound(offsets, barrier_gain, safety_radius)
+
+
+def _boundary_rows(points: np.ndarray, input_maps: np.ndarray | None, barrier_gain: float,
+                   safety_radius: float, boundary_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """rps's four rows per robot keeping points (2, N) inside the rectangle shrunk by R/2.
+
+    Row +y reads  dy/dt <= 0.4 gain (y_max - R/2 - y)^3, and likewise -y, +x, -x.
+    Returns coefficients (N, 4, 2) on u_k and bounds (N, 4).
+    """
+    x_min, x_max, y_min, y_max = np.asarray(boundary_points, dtype=float)
+    x, y = points[0], points[1]
+    margin = safety_radius / 2
+    gaps = np.stack((y_max - margin - y, -y_min - margin + y, x_max - margin - x, -x_min - margin + x), axis=1)
+    if input_maps is None:
+        coefficients = np.broadcast_to(_BOUNDARY_DIRECTIONS, (points.shape[1], 4, 2))
+    else:
+        coefficients = np.einsum("dk,nkl->ndl", _BOUNDARY_DIRECTIONS, input_maps)
+    return coefficients, 0.4 * barrier_gain * gaps**3
+
+
+# ---------------------------------------------------------------------------------------------
+# The QP with a fixed sparsity pattern per robot count
+
+def _csc_pattern(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> tuple[sp.csc_matrix, np.ndarray]:
+    """The CSC matrix of the given nonzeros, and for each CSC slot the index of its nonzero in our
+    row-major data vector (so new data is `data[order]` without rebuilding the matrix)."""
+    tagged = sp.coo_matrix((np.arange(1, rows.size + 1, dtype=float), (rows, cols)), shape=shape).tocsc()
+    tagged.sort_indices()
+    order = tagged.data.astype(np.int64) - 1
+    return tagged, order
+
+
+class _FixedProblem:
+    """The certificate QP for one (robot count, obstacle count): pattern, bounds and OSQP solvers.
+
+    Rows: collision rows (pairs, 4 nonzeros; robot-obstacle, 2), boundary rows (2 nonzeros each),
+    box rows (identity). The slack problem adds one variable per collision row.
+    """
+
+    def __init__(self, n_robots: int, n_obstacles: int, boundary_rows_per_robot: int,
+                 box_limit: float | None, cost_block: np.ndarray):
+        robots = np.arange(n_robots)
+        first, second = np.triu_indices(n_robots, 1)
+        n_pairs = first.size
+        obstacle_robot = np.repeat(robots, n_obstacles)
+        boundary_robot = np.repeat(robots, boundary_rows_per_robot)
+        self.n_collision = n_pairs + obstacle_robot.size
+        n_boundary = boundary_robot.size
+        self.n_box = 2 * n_robots if box_limit is not None else 0
+        self.n_vars = 2 * n_robots
+        self.n_rows = self.n_collision + n_boundary + self.n_box
+
+        def own_columns(robot):  # the two decision variables of each listed robot
+            return np.stack((2 * robot, 2 * robot + 1), axis=1).ravel()
+
+        self.rows = np.concatenate((
+            np.repeat(np.arange(n_pairs), 4),
+            np.repeat(n_pairs + np.arange(obstacle_robot.size), 2),
+            np.repeat(self.n_collision + np.arange(n_boundary), 2),
+            self.n_collision + n_boundary + np.arange(self.n_box),
+        ))
+        self.cols = np.concatenate((
+            np.stack((2 * first, 2 * first + 1, 2 * second, 2 * second + 1), axis=1).ravel(),
+            own_columns(obstacle_robot), own_columns(boundary_robot), np.arange(self.n_box),
+        ))
+        self.A, self.order = _csc_pattern(self.rows, self.cols, (self.n_rows, self.n_vars))
+        self.box_limit = box_limit
+        self.lower = np.full(self.n_rows, -np.inf)
+        self.upper_box = np.array([]) if box_limit is None else np.full(self.n_box, box_limit)
+        if box_limit is not None:
+            self.lower[self.n_rows - self.n_box:] = -box_limit
+        self.hessian = sp.kron(sp.identity(n_robots), sp.csc_matrix(2.0 * cost_block), format="csc")
+        self.slack_penalty = SLACK_WEIGHT * np.trace(cost_block) / 2
+        self.solver: osqp.OSQP | None = None
+        self.slack_solver: osqp.OSQP | None = None
+        self._slack_order: np.ndarray | None = None
+
+    def _setup(self, matrix: sp.csc_matrix, hessian: sp.csc_matrix, q, lower, upper) -> osqp.OSQP:
+        solver = osqp.OSQP()
+        solver.setup(P=sp.triu(hessian, format="csc"), q=q, A=matrix, l=lower, u=upper, **OSQP_SETTINGS)
+        return solver
+
+    @staticmethod
+    def _run(solver: osqp.OSQP):
+        """Solve; if polishing did not succeed, the ADMM answer is only 1e-5 accurate: continue it to 1e-8."""
+        result = solver.solve(raise_error=False)
+        if result.info.status_val == _SOLVED and result.info.status_polish != _POLISH_SUCCEEDED:
+            solver.update_settings(**TIGHT_TOLERANCE)
+            result = solver.solve(raise_error=False)
+            solver.update_settings(eps_abs=OSQP_SETTINGS["eps_abs"], eps_rel=OSQP_SETTINGS["eps_rel"])
+        return result
+
+    def solve(self, data: np.ndarray, upper: np.ndarray, q: np.ndarray) -> np.ndarray | None:
+        """The exact optimum (n_vars,) for row data (nonzeros in our order) and upper bounds, or None."""
+        matrix_values = data[self.order]
+        if self.solver is None:  # set up with real data: OSQP's scaling is computed here
+            self.A.data = matrix_values
+            self.solver = self._setup(self.A, self.hessian, q, self.lower, upper)
+        else:
+            self.solver.update(q=q, u=upper, Ax=matrix_values)
+        result = self._run(self.solver)
+        if result.info.status_val == _SOLVED:
+            return np.array(result.x[: self.n_vars])
+        # an infeasible run leaves diverging iterates: do not warm-start the next call from them
+        self.solver.warm_start(x=np.zeros(self.n_vars), y=np.zeros(self.n_rows))
+        return None
+
+    def solve_with_slack(self, data: np.ndarray, upper: np.ndarray, q: np.ndarray) -> np.ndarray | None:
+        """The same QP with a_r . u - s_r <= b_r, s >= 0 on each collision row and slack_penalty * s^2."""
+        n_slack = self.n_collision
+        slack_data = np.concatenate((data, -np.ones(n_slack), np.ones(n_slack)))
+        if self.slack_solver is None:
+            rows = np.concatenate((self.rows, np.arange(n_slack), self.n_rows + np.arange(n_slack)))
+            slack_columns = self.n_vars + np.arange(n_slack)
+            cols = np.concatenate((self.cols, slack_columns, slack_columns))
+            matrix, self._slack_order = _csc_pattern(rows, cols, (self.n_rows + n_slack, self.n_vars + n_slack))
+            matrix.data = slack_data[self._slack_order]
+            hessian = sp.block_diag((self.hessian, 2 * self.slack_penalty * sp.identity(n_slack)), format="csc")
+            self.slack_solver = self._setup(matrix, hessian, np.concatenate((q, np.zeros(n_slack))),
+                                            np.concatenate((self.lower, np.zeros(n_slack))),
+                                            np.concatenate((upper, np.full(n_slack, np.inf))))
+        else:
+            self.slack_solver.update(q=np.concatenate((q, np.zeros(n_slack))),
+                                     u=np.concatenate((upper, np.full(n_slack, np.inf))),
+                                     Ax=slack_data[self._slack_order])
+        result = self._run(self.slack_solver)
+        if result.info.status_val == _SOLVED:
+            return np.array(result.x[: self.n_vars])
+        self.slack_solver.warm_start(x=np.zeros(self.n_vars + n_slack), y=np.zeros(self.n_rows + n_slack))
+        return None
+
+
+class _SafetyQP:
+    """min sum_k (u_k - u_hat_k)^T W (u_k - u_hat_k) under collision, boundary and box rows.
+
+    One per certificate callable: caches a _FixedProblem per (robot count, obstacle count) and
+    counts outcomes in `stats`.
+    """
+
+    def __init__(self, cost_block: np.ndarray, box_limit: float | None = None):
+        self.cost_block = np.asarray(cost_block, dtype=float)
+        self.box_limit = box_limit
+        self.stats = CertificateStats()
+        self._problems: dict[tuple[int, int], _FixedProblem] = {}
+
+    def __call__(self, u_hat: np.ndarray, collision_coefficients: list[np.ndarray],
+                 collision_bounds: list[np.ndarray], boundary_coefficients: np.ndarray | None = None,
+                 boundary_bounds: np.ndarray | None = None, n_obstacles: int = 0) -> tuple[np.ndarray, str]:
+        """Filter u_hat (2, N). collision_* are [pair rows (P, 4), (P,)] and optionally
+        [obstacle rows (N*M, 2), (N*M,)]; boundary_* are (N, 4, 2), (N, 4) or None.
+        Returns (u (2, N), outcome) with outcome one of 'skipped', 'solved', 'slack', 'failed'."""
+        self.stats.calls += 1
+        n_robots = u_hat.shape[1]
+        u_flat = u_hat.T.ravel()  # [u_1x, u_1y, u_2x, ...]: robot k owns entries 2k, 2k+1
+        # a lone robot has no pair rows: empty blocks add nothing to the problem
+        blocks = [(c, b) for c, b in zip(collision_coefficients, collision_bounds) if len(b)]
+        coefficients = [c.reshape(len(b), -1) for c, b in blocks]
+        bounds = [b for _, b in blocks]
+        # unit-norm collision rows: same feasible set; tolerance and slack in units of u
+        for index, (c, b) in enumerate(zip(coefficients, bounds)):
+            norms = np.linalg.norm(c, axis=1)
+            scale = np.where(norms > 1e-12, 1.0 / np.maximum(norms, 1e-12), 1.0)
+            coefficients[index], bounds[index] = c * scale[:, None], b * scale
+        if boundary_coefficients is not None:
+            coefficients.append(np.reshape(boundary_coefficients, (-1, 2)))
+            bounds.append(np.ravel(boundary_bounds))
+        row_data = np.concatenate([c.ravel() for c in coefficients] + [np.ones(2 * n_robots if self.box_limit else 0)])
+        upper = np.concatenate(bounds)
+        if not (np.all(np.isfinite(row_data)) and np.all(np.isfinite(upper)) and np.all(np.isfinite(u_flat))):
+            self.stats.failed += 1
+            return np.zeros_like(u_hat, dtype=float), "failed"
+
+        problem = self._problems.get((n_robots, n_obstacles))
+        if problem is None:
+            rows_per_robot = 0 if boundary_coefficients is None else 4
+            problem = _FixedProblem(n_robots, n_obstacles, rows_per_robot, self.box_limit, self.cost_block)
+            self._problems[(n_robots, n_obstacles)] = problem
+
+        # Exactness shortcut: if u_hat satisfies every row, the zero-cost point u_hat is the optimum.
+        problem.A.data = row_data[problem.order]
+        row_values = problem.A @ u_flat
+        n_general = upper.size
+        box_ok = self.box_limit is None or np.all(np.abs(u_flat) <= self.box_limit)
+        if box_ok and np.all(row_values[:n_general] <= upper):
+            self.stats.skipped_feasible += 1
+            return np.array(u_hat, dtype=float), "skipped"
+
+        upper_all = np.concatenate((upper, problem.upper_box))
+        q = -(problem.hessian @ u_flat)
+        solution = problem.solve(row_data, upper_all, q)
+        outcome = "solved"
+        if solution is None:
+            solution = problem.solve_with_slack(row_data, upper_all, q)
+            outcome = "slack"
+        if solution is None:
+            self.stats.failed += 1
+            return np.zeros_like(u_hat, dtype=float), "failed"
+        if outcome == "solved":
+            self.stats.solved += 1
+        else:
+            self.stats.slack_used += 1
+        return solution.reshape(n_robots, 2).T.copy(), outcome
+
+
+# ---------------------------------------------------------------------------------------------
+# rps factories
+
+def _check_certificate_arguments(barrier_gain, safety_radius, magnitude_limit=0.2) -> None:
+    if not barrier_gain > 0:
+        raise ValueError(f"barrier_gain must be positive, got {barrier_gain!r}")
+    if not safety_radius >= 0.12:
+        raise ValueError(f"safety_radius must be >= 0.12 m (the robot diameter), got {safety_radius!r}")
+    if not 0 < magnitude_limit <= 0.2:
+        raise ValueError(f"magnitude_limit must be in (0, 0.2] m/s, got {magnitude_limit!r}")
+
+
+def _single_integrator_certificate(barrier_gain, safety_radius, magnitude_limit, boundary_points):
+    _check_certificate_arguments(barrier_gain, safety_radius, magnitude_limit)
+    qp = _SafetyQP(cost_block=np.eye(2))
+
+    def f(dxi, x):
+        """dxi (2, N) m/s nominal velocities, x (2, N) m positions -> (2, N) m/s safe velocities."""
+        dxi = limit_magnitude(dxi, magnitude_limit)
+        pair_coefficients, pair_bounds = _pair_rows(x, None, barrier_gain, safety_radius)
+        boundary = (None, None) if boundary_points is None else _boundary_rows(
+            x, None, barrier_gain, safety_radius, boundary_points)
+        return qp(dxi, [pair_coefficients], [pair_bounds], *boundary)[0]
+
+    f.stats = qp.stats
+    return f
+
+
+def create_single_integrator_barrier_certificate(barrier_gain=100, safety_radius=0.17, magnitude_limit=0.2):
+    """Pairwise collision avoidance for single integrators (rps): min |u - dxi|^2, dxi norm-clipped first.
+
+    -> f(dxi (2, N) m/s, x (2, N) m) -> (2, N) m/s, with f.stats
+    """
+    return _single_integrator_certificate(barrier_gain, safety_radius, magnitude_limit, None)
+
+
+def create_single_integrator_barrier_certificate_with_boundary(barrier_gain=100, safety_radius=0.17, magnitude_limit=0.2,
+                                                               boundary_points=ARENA):
+    """As create_single_integrator_barrier_certificate, plus rps's 4 boundary rows per robot.
+
+    boundary_points: [x_min, x_max, y_min, y_max] m. -> f(dxi (2, N), x (2, N)) -> (2, N), with f.stats
+    """
+    return _single_integrator_certificate(barrier_gain, safety_radius, magnitude_limit, boundary_points)
+
+
+def _unicycle_certificate(si_barrier_cert, projection_distance):
+    # rps: filter the velocity of the point projection_distance ahead, at radius R + l, map back
+    si_to_uni_dyn, uni_to_si_states = create_si_to_uni_mapping(projection_distance=projection_distance)
+    uni_to_si_dyn = create_uni_to_si_dynamics(projection_distance=projection_distance)
+
+    def f(dxu, x):
+        """dxu (2, N) [v m/s; w rad/s], x (3, N) poses -> (2, N) safe unicycle velocities."""
+        return si_to_uni_dyn(si_barrier_cert(uni_to_si_dyn(dxu, x), uni_to_si_states(x)), x)
+
+    f.stats = si_barrier_cert.stats
+    return f
+
+
+def create_unicycle_barrier_certificate(barrier_gain=100, safety_radius=0.12, projection_distance=0.05, magnitude_limit=0.2):
+    """Unicycle certificate of rps: the single-integrator certificate at the projected point, radius R + l.
+
+    -> f(dxu (2, N), x (3, N)) -> (2, N), with f.stats
+    """
+    return _unicycle_certificate(create_single_integrator_barrier_certificate(
+        barrier_gain=barrier_gain, safety_radius=safety_radius + projection_distance,
+        magnitude_limit=magnitude_limit), projection_distance)
+
+
+def create_unicycle_barrier_certificate_with_boundary(barrier_gain=100, safety_radius=0.12, projection_distance=0.05,
+                                                      magnitude_limit=0.2, boundary_points=ARENA):
+    """As create_unicycle_barrier_certificate, plus the boundary rows (at the projected point, radius R + l).
+
+    -> f(dxu (2, N), x (3, N)) -> (2, N), with f.stats
+    """
+    return _unicycle_certificate(create_single_integrator_barrier_certificate_with_boundary(
+        barrier_gain=barrier_gain, safety_radius=safety_radius + projection_distance,
+        magnitude_limit=magnitude_limit, boundary_points=boundary_points), projection_distance)
+
+
+def _differential_drive_certificate(disturbance, wheel_vel_limit, base_length, wheel_radius, projection_distance,
+                                    barrier_gain, safety_radius, boundary_points):
+    _check_certificate_arguments(barrier_gain, safety_radius)
+    if not (disturbance >= 0 and wheel_vel_limit > 0 and base_length > 0 and wheel_radius > 0 and projection_distance > 0):
+        raise ValueError("disturbance must be >= 0; wheel_vel_limit, base_length, wheel_radius, "
+                         "projection_distance must be positive")
+    l = projection_distance
+    wheels_to_unicycle = np.array([[wheel_radius / 2, wheel_radius / 2],
+                                   [-wheel_radius / base_length, wheel_radius / base_length]])  # D
+    unicycle_to_wheels = np.linalg.inv(wheels_to_unicycle)
+    weighted = np.diag([1.0, l]) @ wheels_to_unicycle  # (v - v_hat)^2 + l^2 (w - w_hat)^2 in wheel speeds
+    qp = _SafetyQP(cost_block=weighted.T @ weighted, box_limit=float(wheel_vel_limit))
+    wheel_inside_limit = wheel_vel_limit * (1 - 1e-9)
+
+    def with_worst_disturbance(coefficients, bounds):
+        # rows read -h_dot <= gain h^3 + min over the box corners (+-d, +-d) of h_dot . delta
+        return coefficients, bounds - disturbance * np.abs(coefficients).sum(axis=1)
+
+    def robust_barriers(dxu, x, obstacles=np.empty(0)):
+        """dxu (2, N) [v; w] nominal, x (3, N) poses, obstacles (2, M) m points -> (2, N) safe [v; w]."""
+        n_robots = dxu.shape[1]
+        cos_h, sin_h = np.cos(x[2]), np.sin(x[2])
+        points = x[:2] + l * np.vstack((cos_h, sin_h))
+        # G_k = M_k D maps robot k's wheel speeds to its projected point's velocity
+        rotations = np.empty((n_robots, 2, 2))
+        rotations[:, 0, 0], rotations[:, 0, 1] = cos_h, -l * sin_h
+        rotations[:, 1, 0], rotations[:, 1, 1] = sin_h, l * cos_h
+        input_maps = rotations @ wheels_to_unicycle
+        coefficients, bounds = [], []
+        c, b = with_worst_disturbance(*_pair_rows(points, input_maps, barrier_gain, safety_radius))
+        coefficients.append(c), bounds.append(b)
+        n_obstacles = obstacles.shape[1] if obstacles.size else 0
+        if n_obstacles:
+            robot = np.repeat(np.arange(n_robots), n_obstacles)
+            offsets = points[:, robot] - np.tile(obstacles, n_robots)
+            c, b = with_worst_disturbance(-_distance_gradient(offsets, input_maps[robot]),
+                                          _barrier_bound(offsets, barrier_gain, safety_radius))
+            coefficients.append(c), bounds.append(b)
+        boundary = (None, None) if boundary_points is None else _boundary_rows(
+            points, input_maps, barrier_gain, safety_radius, boundary_points)
+        wheels, outcome = qp(unicycle_to_wheels @ dxu, coefficients, bounds, *boundary, n_obstacles=n_obstacles)
+        if outcome == "skipped":
+            return np.array(dxu, dtype=float)  # exactly the nominal command, no round trip through D
+        # the solver may end 1e-9 over an active wheel limit; keep the round trip through (v, w) and
+        # the world's per-wheel check (strict >) under it
+        return wheels_to_unicycle @ np.clip(wheels, -wheel_inside_limit, wheel_inside_limit)
+
+    robust_barriers.stats = qp.stats
+    return robust_barriers
+
+
+def create_unicycle_differential_drive_barrier_certificate(max_num_obstacle_points=100, max_num_robots=30, disturbance=5,
+                                                           wheel_vel_limit=12.5, base_length=0.105, wheel_radius=0.016,
+                                                           projection_distance=0.05, barrier_gain=150, safety_radius=0.17):
+    """Robust wheel-space certificate (MATLAB create_uni_barrier_certificate2) without the boundary rows.
+
+    -> robust_barriers(dxu (2, N), x (3, N), obstacles=np.empty(0) (2, M)) -> (2, N), with .stats
+    """
+    return _differential_drive_certificate(disturbance, wheel_vel_limit, base_length, wheel_radius,
+                                           projection_distance, barrier_gain, safety_radius, None)
+
+
+def create_unicycle_differential_drive_barrier_certificate_with_boundary(
+        max_num_obstacle_points=100, max_num_robots=30, disturbance=5, wheel_vel_limit=12.5, base_length=0.105,
+        wheel_radius=0.016, projection_distance=0.05, barrier_gain=150, safety_radius=0.17, boundary_points=ARENA):
+    """Robust wheel-space certificate with the arena boundary (rps): the one the paper's Algorithm 1 uses.
+
+    Decision variable: wheel speeds phi (2, N) rad/s, |phi| <= wheel_vel_limit; objective
+    (v - v_hat)^2 + l^2 (w - w_hat)^2; pair rows robust to a wheel disturbance box (+-d, +-d);
+    boundary rows at the projected points. Primal infeasible -> slack on the pair rows -> zeros.
+    -> robust_barriers(dxu (2, N), x (3, N), obstacles=np.empty(0) (2, M)) -> (2, N), with .stats
+    """
+    return _differential_drive_certificate(disturbance, wheel_vel_limit, base_length, wheel_radius,
+                                           projection_distance, barrier_gain, safety_radius, boundary_points)

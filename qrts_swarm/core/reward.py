@@ -1,0 +1,128 @@
+"""The reward of Fig. 2/3: 13 pose cases read from the four sensors, a value for each.
+
+    rewards, cases = reward(distances, inside, cfg.reward, cfg.sensors)
+
+Readings d (A, 4): 0 front-left (+60 deg), 1 front, 2 front-right (-60 deg), 3 back; inf = no
+echo. Table 1 states s (1 near, 2 mid, 3 far or none) come from qrts_swarm.core.sensors. The
+paper names the cases and the cues (side sensors compared for the middle, front and back sensors
+for heading in or out, which side is nearer for the turn direction); the rules below are ours.
+
+Inside the track (in this order):
+  5  heading straight at a border: the front sees a border within `near` (s1 == 1), or within
+     `mid` (s1 == 2) and it is the nearest of the three front readings (d1 <= d0, d2: the
+     heading is within ~30 deg of the border normal); going straight leaves the track
+  1  centred, clear ahead: the side sensors in the same state (s0 == s2) and s1 == 3
+  2  centred, a border ahead within `mid` (a bend): s0 == s2, s1 <= 2
+  3  off-centre, the left border nearer (d0 < d2): drifting or turning towards it
+  4  off-centre, the right border nearer (d2 < d0)
+Outside the track (in this order):
+  11 no sensor sees the track (all inf)
+  12 every sensor sees the track, the nearest border behind (d3 < min(d0, d1, d2)): leaving
+  13 every sensor sees the track, the nearest border ahead: heading in
+  6  the back sees the track (just came out), the track on the left or straight behind (d0 <= d2)
+  7  the back sees the track, the track on the right (d2 < d0)
+  9  the back sees nothing, the front sees the track (heading to it), on the left (d0 <= d2)
+  10 the back sees nothing, the front sees the track, on the right (d2 < d0)
+  8  only a side sensor sees the track: passing by it
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+
+from qrts_swarm.core.config import RewardConfig, SensorConfig
+from qrts_swarm.core.sensors import sensor_states
+
+N_CASES = 13
+FRONT_LEFT, FRONT, FRONT_RIGHT, BACK = 0, 1, 2, 3
+
+# case -> (inside?, RewardConfig field of its value, sign of the border-distance term: +1 inside
+# gain, -1 outside gain, 0 none). The one table the reward and its bound are computed from.
+CASES: dict[int, tuple[bool, str, int]] = {
+    1: (True, "middle_clear", 0),
+    2: (True, "middle_bend", 0),
+    3: (True, "towards_border", +1),
+    4: (True, "towards_border", +1),
+    5: (True, "at_border", +1),
+    6: (False, "came_out", -1),
+    7: (False, "came_out", -1),
+    8: (False, "passing_by", -1),
+    9: (False, "heading_in", -1),
+    10: (False, "heading_in", -1),
+    11: (False, "lost", 0),
+    12: (False, "leaving", 0),
+    13: (False, "entering", 0),
+}
+
+
+def classify_pose(distances: np.ndarray, inside: np.ndarray, sensors_cfg: SensorConfig) -> np.ndarray:
+    """(A,) int8 pose case in 1..13 from readings (A, 4) in m and inside (A,) bool (rules: module doc)."""
+    d = np.asarray(distances, dtype=np.float64)
+    inside = np.asarray(inside, dtype=bool)
+    s = sensor_states(d, sensors_cfg)
+    left, front, right, back = d[:, FRONT_LEFT], d[:, FRONT], d[:, FRONT_RIGHT], d[:, BACK]
+    seen = np.isfinite(d)
+    track_left = left <= right  # inf compares as farthest; a tie (both inf) counts as left
+    front_nearest = front <= np.minimum(left, right)
+    centred = s[:, FRONT_LEFT] == s[:, FRONT_RIGHT]
+    front_close = s[:, FRONT] <= 2
+    heading_at_border = (s[:, FRONT] == 1) | (front_close & front_nearest)
+
+    every_seen = seen.all(axis=1)
+    inside_case = _first_match([
+        (heading_at_border, 5),
+        (centred & ~front_close, 1),
+        (centred, 2),
+        (left < right, 3),
+    ], default=4)
+    outside_case = _first_match([
+        (~seen.any(axis=1), 11),
+        (every_seen & (back < np.minimum(front, np.minimum(left, right))), 12),
+        (every_seen, 13),
+        (seen[:, BACK] & track_left, 6),
+        (seen[:, BACK], 7),
+        (seen[:, FRONT] & track_left, 9),
+        (seen[:, FRONT], 10),
+    ], default=8)
+    return np.where(inside, inside_case, outside_case).astype(np.int8)
+
+
+def _first_match(rules: list[tuple[np.ndarray, int]], default: int) -> np.ndarray:
+    """The case of the first rule whose condition (A,) holds (np.select, without its overhead)."""
+    case = np.full(rules[0][0].shape, default, dtype=np.int8)
+    for condition, value in reversed(rules):
+        case = np.where(condition, np.int8(value), case)
+    return case
+
+
+@functools.lru_cache(maxsize=32)
+def _case_table(cfg: RewardConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(14,) constant part (general + case value) and (14,) border-distance gain, indexed by case."""
+    constant, gain = np.zeros(N_CASES + 1), np.zeros(N_CASES + 1)
+    for case, (is_inside, field, sign) in CASES.items():
+        constant[case] = (cfg.inside if is_inside else cfg.outside) + getattr(cfg, field)
+        gain[case] = sign * (cfg.inside_distance_gain if sign > 0 else cfg.outside_distance_gain)
+    constant.setflags(write=False)
+    gain.setflags(write=False)
+    return constant, gain
+
+
+def reward(distances: np.ndarray, inside: np.ndarray, cfg: RewardConfig,
+           sensors_cfg: SensorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Rewards (A,) float64 and pose cases (A,) int8 for readings (A, 4) and inside (A,).
+
+    r = general + case value + gain * min(border_distance, distance_cap), border_distance the
+    smallest finite reading (inf when none, which only case 11 has, and it has no distance term).
+    """
+    cases = classify_pose(distances, inside, sensors_cfg)
+    constant, gain = _case_table(cfg)
+    border_distance = np.minimum(np.min(distances, axis=1), cfg.distance_cap)
+    return constant[cases] + gain[cases] * border_distance, cases
+
+
+def reward_bound(cfg: RewardConfig) -> float:
+    """max |r| over every case and border distance: the reward is linear in d in [0, distance_cap]."""
+    constant, gain = _case_table(cfg)
+    return float(max(np.abs(constant[1:]).max(), np.abs(constant[1:] + gain[1:] * cfg.distance_cap).max()))

@@ -1,0 +1,125 @@
+"""`qrts-swarm run --engine inprocess`: train the whole swarm in this process and write the run
+directory. The bus launcher writes the same files through the same functions."""
+
+from __future__ import annotations
+
+import signal
+import socket
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from qrts_swarm.core.config import Config
+from qrts_swarm.core.metrics import mcr, srp
+from qrts_swarm.engine import rundir
+from qrts_swarm.engine.train import TrainResult, train
+
+
+def new_run_id() -> str:
+    return time.strftime("r%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
+
+
+def summarize(result: TrainResult, *, run_id: str, engine: str, members: list[dict[str, Any]],
+              faults: list[dict[str, Any]] | None = None, bus: dict[str, Any] | None = None) -> dict[str, Any]:
+    """summary.json (DESIGN.md §4) of a finished or interrupted run."""
+    cfg = result.config
+    curve = mcr(result.rewards) if result.ticks else np.zeros(0)
+    window = rundir.smoothing_window(cfg.agents, result.ticks)
+    tail = curve[-window:] if result.ticks else curve
+    return {
+        "schema": rundir.SUMMARY_SCHEMA,
+        "run_id": run_id,
+        "engine": engine,
+        "aggregation": cfg.aggregation,
+        "clock": cfg.clock,
+        "seed": cfg.seed,
+        "agents": cfg.agents,
+        "iterations": result.ticks,
+        "episodes_planned": cfg.episodes,
+        "iterations_per_episode": cfg.iterations,
+        "completed": result.ticks == cfg.episodes * cfg.iterations,
+        "wall_s": round(result.wall_s, 3),
+        "ticks_per_s": round(result.ticks / result.wall_s, 1) if result.wall_s > 0 else None,
+        "mcr_final": float(tail.mean()) if tail.size else None,
+        "mcr_window": window,
+        "success_rate": srp(result.inside) if result.ticks else None,
+        "q_swarm_sha256": rundir.q_swarm_sha256(result.q_swarm),
+        "q_local_sha256": [rundir.q_swarm_sha256(q) for q in result.q_local],
+        "members": members,
+        "violations": result.violations,
+        "certificate": result.certificate,
+        "avoidance_share": float(result.avoiding.mean()) if result.ticks else None,
+        "faults": faults or [],
+        "bus": bus or {},
+        "host": socket.gethostname(),
+    }
+
+
+def write_results(out: Path, result: TrainResult, summary: dict[str, Any]) -> None:
+    """Everything but run.json: summary, rewards, tables and the MCR plot."""
+    meta = {"run_id": summary["run_id"], "ticks": result.ticks, "config": result.config.to_dict()}
+    rundir.save_tables(out / "tables.npz", result.q_swarm, meta, q_local=result.q_local)
+    rundir.write_rewards(out / "rewards.npz", result.rewards, result.inside)
+    if result.ticks:
+        rundir.write_mcr_plot(out / "mcr.png", {f"{result.config.agents} agent(s)": mcr(result.rewards)},
+                              f"MCR, {result.config.agents} agent(s), {result.config.aggregation}",
+                              summary["mcr_window"])
+    rundir.write_json(out / "summary.json", summary)
+
+
+def run_inprocess(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool = True) -> dict[str, Any]:
+    """Train in this process, writing run.json first and the rest at the end (also on Ctrl-C)."""
+    cfg.validate()
+    run_id = run_id or new_run_id()
+    out.mkdir(parents=True, exist_ok=True)
+    rundir.write_json(out / "run.json", {"schema": "qrts-swarm/run/1", "run_id": run_id, "engine": "inprocess",
+                                         "endpoint": None, "config": cfg.to_dict()})
+    interrupted = {"flag": False}
+
+    def on_sigint(signum, frame):  # finish the tick, then stop and write what was learned
+        interrupted["flag"] = True
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        with _progress(progress, cfg.episodes * cfg.iterations) as report:
+            result = train(cfg, on_progress=report, stop=lambda: interrupted["flag"])
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    members = [{"id": f"a{i}", "joined_tick": 0, "left_tick": result.ticks} for i in range(cfg.agents)]
+    summary = summarize(result, run_id=run_id, engine="inprocess", members=members)
+    summary["interrupted"] = interrupted["flag"]
+    write_results(out, result, summary)
+    return summary
+
+
+class _progress:
+    """A rich progress bar with tick rate and MCR, or nothing."""
+
+    def __init__(self, enabled: bool, total: int):
+        self.enabled, self.total = enabled, total
+
+    def __enter__(self):
+        if not self.enabled:
+            return None
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        self.bar = Progress(TextColumn("[bold]training"), BarColumn(), MofNCompleteColumn(),
+                            TextColumn("{task.fields[rate]:>7} ticks/s  MCR {task.fields[mcr]}"),
+                            TimeRemainingColumn(), transient=False)
+        self.bar.__enter__()
+        self.task = self.bar.add_task("train", total=self.total, rate="-", mcr="-")
+        self.t0, self.last = time.perf_counter(), 0
+
+        def report(tick: int, recent_mcr: float) -> None:
+            rate = tick / max(time.perf_counter() - self.t0, 1e-9)
+            self.bar.update(self.task, completed=tick, rate=f"{rate:,.0f}", mcr=f"{recent_mcr:+.3f}")
+
+        return report
+
+    def __exit__(self, *exc):
+        if self.enabled:
+            self.bar.__exit__(*exc)
+        return False

@@ -1,0 +1,137 @@
+"""The run directory (DESIGN.md §4), written atomically, and the checkpoint format.
+
+    run.json        at start: run id, engine, the endpoint to connect to, the config
+    summary.json    at the end: the figures of the run (SUMMARY_SCHEMA)
+    rewards.npz     per-iteration rewards (T, A) and inside flags (T, A)
+    tables.npz      q (S, 3) the swarm table, q_local (A, S, 3), meta (a JSON string)
+    mcr.png         the MCR curve (movmean-smoothed)
+
+Every file is written to a temporary file in the same folder, fsynced, then renamed, so a crash
+never leaves a half-written file under the final name.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from qrts_swarm.core.state import N_ACTIONS, N_STATES
+
+SUMMARY_SCHEMA = "qrts-swarm/summary/1"
+TABLES_SCHEMA = "qrts-swarm/tables/1"
+
+
+class CheckpointError(ValueError):
+    """A table file is missing, corrupt or of the wrong shape; the message names the file."""
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    dir_fd = os.open(path.parent, os.O_RDONLY)  # make the rename itself durable
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n").encode())
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def q_swarm_sha256(q_swarm: np.ndarray) -> str:
+    """sha256 of the swarm table's bytes, float64, C order (the determinism fingerprint)."""
+    return hashlib.sha256(np.ascontiguousarray(q_swarm, dtype=np.float64).tobytes()).hexdigest()
+
+
+def save_tables(path: str | Path, q: np.ndarray, meta: dict[str, Any], q_local: np.ndarray | None = None) -> None:
+    """Write a table file: array `q` (S, 3) float64, optional `q_local`, and a JSON `meta` string."""
+    arrays = {"q": np.ascontiguousarray(q, dtype=np.float64),
+              "meta": np.array(json.dumps({"schema": TABLES_SCHEMA, **meta}, default=_json_default))}
+    if q_local is not None:
+        arrays["q_local"] = np.ascontiguousarray(q_local, dtype=np.float64)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_tables(path: str | Path) -> tuple[np.ndarray, dict[str, Any], np.ndarray | None]:
+    """Read a table file written by save_tables; CheckpointError (one line) if it is not one."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            q = np.array(data["q"], dtype=np.float64)
+            meta = json.loads(str(data["meta"])) if "meta" in data else {}
+            q_local = np.array(data["q_local"], dtype=np.float64) if "q_local" in data else None
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: no such table file; pass the tables.npz of a finished run") from None
+    except Exception as exc:  # zip, npy and JSON errors all mean the same thing to the user
+        raise CheckpointError(f"{path}: not a readable table file ({type(exc).__name__}: {exc}); "
+                              "it may be truncated: use an earlier checkpoint") from None
+    if q.shape != (N_STATES, N_ACTIONS) or not np.all(np.isfinite(q)):
+        raise CheckpointError(f"{path}: array q has shape {q.shape} or non-finite values; "
+                              f"expected finite ({N_STATES}, {N_ACTIONS})")
+    return q, meta, q_local
+
+
+def write_rewards(path: str | Path, rewards: np.ndarray, inside: np.ndarray) -> None:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, rewards=rewards, inside=inside)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def smoothing_window(n_agents: int, n_ticks: int) -> int:
+    """The paper's movmean window (50,000 for one agent, 15,000 for several), capped for short runs."""
+    paper = 50_000 if n_agents == 1 else 15_000
+    return max(1, min(paper, n_ticks // 10))
+
+
+def write_mcr_plot(path: str | Path, curves: dict[str, np.ndarray], title: str, window: int) -> None:
+    """PNG of movmean-smoothed MCR curves, one line per label."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from qrts_swarm.core.metrics import movmean
+
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
+    for label, mcr in curves.items():
+        ax.plot(np.arange(1, len(mcr) + 1), movmean(mcr, window), label=label, lw=1.4)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(f"MCR (movmean, k={window:,})")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    if len(curves) > 1:
+        ax.legend()
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())

@@ -1,0 +1,177 @@
+"""The in-process engine: the whole swarm in one process, read top to bottom.
+
+One tick, the same order the distributed nodes follow:
+  1. the world observes (sensors, inside flag, nearby flag)
+  2. every agent's learning phase: Q-RTS update (eq. 2) of the transition that ends now
+  3. the swarm table is recomputed on the rows that changed (eq. 3)
+  4. every agent's decision phase: epsilon-greedy on Q' (eq. 2) with the new swarm table
+  5. the world moves: collision avoidance, robust certificate, wheel clip, Euler step
+
+    result = train(Config(agents=4, episodes=20))
+    result.q_swarm, result.rewards, result.inside
+
+It is the reference for experiments and for the determinism check against the bus engine.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from qrts_swarm.core.config import Config
+from qrts_swarm.core.learner import Learners
+from qrts_swarm.core.qrts import swarm_aggregate
+from qrts_swarm.core.state import N_ACTIONS, N_STATES
+from qrts_swarm.core.streams import world_rng
+from qrts_swarm.core.tracks import Track
+from qrts_swarm.core.world import World
+
+
+PROGRESS_EVERY = 500  # ticks between progress callbacks
+
+
+@dataclass
+class TrainResult:
+    """Everything a run produced (arrays over ticks t and agents a)."""
+
+    config: Config
+    q_local: np.ndarray  # (A, S, 3) each agent's table
+    q_swarm: np.ndarray  # (S, 3) the swarm table (eq. 3 over q_local)
+    rewards: np.ndarray  # (T, A) recorded reward of every agent every tick
+    inside: np.ndarray  # (T, A) bool, agent inside the track
+    avoiding: np.ndarray  # (T, A) bool, agent handed to collision avoidance
+    violations: dict  # Robotarium-style counters over the run
+    certificate: dict  # certificate solver stats
+    wall_s: float
+    ticks: int
+    poses: np.ndarray | None = None  # (T, 3, A) when record_poses
+    extra: dict = field(default_factory=dict)
+
+
+class SwarmTable:
+    """The swarm table(s) the agents see, kept by the rule of `cfg.aggregation`.
+
+    coordinator / p2p without range: one Q_sw, eq. 3 over every agent's table.
+    p2p with comm_range > 0: agent i keeps the latest rows it received from each peer in range,
+    and its own Q_sw view is eq. 3 over those (DQ-RTS style).
+    independent: each agent sees its own table, so Q' = Q_i and eq. 2 is plain Q-learning.
+    """
+
+    def __init__(self, cfg: Config, n_agents: int, q_local: np.ndarray):
+        self.mode = cfg.aggregation
+        self.comm_range = cfg.comm_range
+        self.q_local = q_local
+        if self.mode == "independent":
+            self.view = q_local  # (A, S, 3): the caller's own tables, live
+        elif self.mode == "p2p" and self.comm_range > 0:
+            self.received = np.repeat(q_local[None], n_agents, axis=0)  # (A_receiver, A_sender, S, 3)
+            self.view = swarm_aggregate(np.moveaxis(self.received, 1, 0))  # (A, S, 3)
+        else:
+            self.view = swarm_aggregate(q_local)  # (S, 3)
+
+    def update(self, changed: np.ndarray, poses: np.ndarray) -> None:
+        """Recompute the swarm rows agents changed this tick (changed (A,), -1 = none)."""
+        senders = np.flatnonzero(changed >= 0)
+        if senders.size == 0 or self.mode == "independent":
+            return
+        rows = np.unique(changed[senders])
+        if self.mode == "p2p" and self.comm_range > 0:
+            xy = poses[:2]
+            in_range = np.hypot(xy[0][:, None] - xy[0], xy[1][:, None] - xy[1]) <= self.comm_range
+            for j in senders:  # a sender's new row reaches every receiver in range (and itself)
+                s = changed[j]
+                self.received[in_range[:, j], j, s] = self.q_local[j, s]
+            self.view[:, rows] = swarm_aggregate(np.moveaxis(self.received[:, :, rows], 1, 0))
+        else:
+            self.view[rows] = swarm_aggregate(self.q_local[:, rows])
+
+    def global_table(self) -> np.ndarray:
+        """Q_sw over all agents' tables (what summary.json hashes), whatever the mode."""
+        return swarm_aggregate(self.q_local)
+
+
+def train(
+    cfg: Config,
+    *,
+    training: bool = True,
+    q_init: np.ndarray | None = None,
+    track_schedule: dict[int, Track] | None = None,
+    record_poses: bool = False,
+    on_episode: Callable[[int, "TrainResult"], None] | None = None,
+    on_progress: Callable[[int, float], None] | None = None,
+    stop: Callable[[], bool] | None = None,
+) -> TrainResult:
+    """Run cfg.episodes episodes of cfg.iterations ticks with cfg.agents agents.
+
+    q_init (S, 3) or (A, S, 3) warm-starts the agents (evaluation of a trained table);
+    track_schedule maps a global tick to a track switched in at that tick (dynamic track);
+    on_episode(episode, partial_result) is called after each episode; on_progress(tick, mcr) every
+    PROGRESS_EVERY ticks with the MCR of those ticks; stop() is checked every
+    tick and ends the run early, keeping what was learned.
+    """
+    cfg.validate()
+    n_agents, n_ticks = cfg.agents, cfg.episodes * cfg.iterations
+    world = World(cfg, n_agents, world_rng(cfg.seed))
+    learners = Learners(cfg, range(n_agents), cfg.seed, q_init=_broadcast(q_init, n_agents))
+    swarm = SwarmTable(cfg, n_agents, learners.q_local)
+
+    rewards = np.zeros((n_ticks, n_agents))
+    inside = np.zeros((n_ticks, n_agents), dtype=bool)
+    avoiding = np.zeros((n_ticks, n_agents), dtype=bool)
+    poses = np.zeros((n_ticks, 3, n_agents)) if record_poses else None
+    start, tick = time.perf_counter(), 0
+    for episode in range(cfg.episodes):
+        obs = world.reset()
+        learners.reset_episode()
+        for _ in range(cfg.iterations):
+            if track_schedule and tick in track_schedule:
+                world.set_track(track_schedule[tick])
+                obs = world.observe()
+            changed = learners.observe(obs.distances, obs.inside, obs.nearby, swarm.view)
+            swarm.update(changed, obs.poses)
+            actions = learners.decide(swarm.view, training)
+            rewards[tick], inside[tick], avoiding[tick] = learners.rewards, obs.inside, obs.nearby
+            if poses is not None:
+                poses[tick] = obs.poses
+            obs = world.step(actions)
+            tick += 1
+            if on_progress is not None and tick % PROGRESS_EVERY == 0:
+                on_progress(tick, float(rewards[tick - PROGRESS_EVERY:tick].mean()))
+            if stop is not None and stop():
+                break
+        if on_episode is not None:
+            on_episode(episode, _result(cfg, learners, swarm, world, rewards, inside, avoiding, poses, start, tick))
+        if stop is not None and stop():
+            break
+    return _result(cfg, learners, swarm, world, rewards, inside, avoiding, poses, start, tick)
+
+
+def _broadcast(q_init: np.ndarray | None, n_agents: int) -> np.ndarray | None:
+    if q_init is None:
+        return None
+    q_init = np.asarray(q_init, dtype=np.float64)
+    if q_init.shape == (N_STATES, N_ACTIONS):
+        return np.repeat(q_init[None], n_agents, axis=0)
+    if q_init.shape != (n_agents, N_STATES, N_ACTIONS):
+        raise ValueError(f"q_init has shape {q_init.shape}; expected ({N_STATES}, {N_ACTIONS}) or "
+                         f"({n_agents}, {N_STATES}, {N_ACTIONS})")
+    return q_init.copy()
+
+
+def _result(cfg, learners, swarm, world, rewards, inside, avoiding, poses, start, tick) -> TrainResult:
+    return TrainResult(
+        config=cfg,
+        q_local=learners.q_local.copy(),
+        q_swarm=swarm.global_table(),
+        rewards=rewards[:tick],
+        inside=inside[:tick],
+        avoiding=avoiding[:tick],
+        violations=world.violations.to_dict(),
+        certificate=world.avoidance.stats.to_dict(),
+        wall_s=time.perf_counter() - start,
+        ticks=tick,
+        poses=None if poses is None else poses[:tick],
+    )
