@@ -16,6 +16,7 @@ import click
 
 from qrts_swarm import __version__
 from qrts_swarm.core.config import Config, ConfigError
+from qrts_swarm.core.tracks import TrackError, get_track
 
 USER_ERRORS: tuple[type[BaseException], ...] = (ConfigError,)
 
@@ -44,8 +45,9 @@ def load_config(config_file: str | None, overrides: dict[str, Any]) -> Config:
         if learning:
             cfg = cfg.replace(learning=dataclasses.replace(cfg.learning, **learning))
         cfg = cfg.replace(**{k: v for k, v in overrides.items() if v is not None})
+        get_track(cfg.track)  # an unknown preset or a bad track file fails here, before anything starts
         return cfg.validate()
-    except ConfigError as exc:
+    except (ConfigError, TrackError) as exc:
         fail(str(exc))
     raise AssertionError("unreachable")
 

@@ -130,7 +130,7 @@ def train(
             if track_schedule and tick in track_schedule:
                 world.set_track(track_schedule[tick])
                 obs = world.observe()
-            changed = learners.observe(obs.distances, obs.inside, obs.nearby, swarm.view)
+            changed = learners.observe(obs.distances, obs.inside, obs.nearby, swarm.view, training)
             swarm.update(changed, obs.poses)
             actions = learners.decide(swarm.view, training)
             rewards[tick], inside[tick], avoiding[tick] = learners.rewards, obs.inside, obs.nearby
