@@ -103,6 +103,7 @@ SCHEMAS: dict[str, Schema] = {
         "tick": _TICK,
         "agent": Spec("id"),
         "action": Spec("int", 0, N_ACTIONS - 1),
+        "reward": Spec("float", optional=True),  # the agent's recorded reward this tick (MCR at the world)
     }, id_field="agent"),
     "q_rows": Schema({
         "tick": _TICK,

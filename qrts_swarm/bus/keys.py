@@ -6,6 +6,7 @@
     keys.qsw(run)                  qrts/<run>/qsw               coordinator -> agents, one per tick
     keys.qsw_table(run)            qrts/<run>/qsw/table         queryable: the whole Q_sw
     keys.q_table(run, agent)       qrts/<run>/q/<agent>/table   queryable: an agent's whole Q_i
+    keys.config(run)               qrts/<run>/config            queryable (world): a `reply` whose result is the Config
     keys.alive(run, role, id)      qrts/<run>/alive/<role>/<id> liveliness token
     keys.metrics(run, role, id)    qrts/<run>/metrics/<role>/<id>
     keys.ctl(run, target)          qrts/<run>/ctl/req/<target>  control directive (target: node id or "all")
@@ -91,6 +92,10 @@ def qsw_table(run_id: str) -> str:
     return f"{root(run_id)}/qsw/table"
 
 
+def config(run_id: str) -> str:
+    return f"{root(run_id)}/config"
+
+
 def alive(run_id: str, role: str, node_id: str) -> str:
     return f"{root(run_id)}/alive/{check_role(role)}/{check_id(node_id)}"
 
@@ -150,6 +155,7 @@ _PARSERS: tuple[tuple[re.Pattern[str], str], ...] = tuple(
         (r"q/(?P<id>[A-Za-z0-9_-]{1,64})/table", "q_table"),
         (r"qsw", "qsw"),
         (r"qsw/table", "qsw_table"),
+        (r"config", "config"),
         (r"alive/(?P<role>[a-z]+)/(?P<id>[A-Za-z0-9_-]{1,64})", "alive"),
         (r"metrics/(?P<role>[a-z]+)/(?P<id>[A-Za-z0-9_-]{1,64})", "metrics"),
         (r"ctl/req/(?P<id>[A-Za-z0-9_-]{1,64})", "ctl"),

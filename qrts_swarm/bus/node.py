@@ -167,6 +167,12 @@ class Bus:
             session.close()
             raise
 
+    def declare_token(self) -> None:
+        """Declare the liveliness token now (open with token=False, subscribe, then call this: whoever
+        sees the token can already reach the node's subscribers)."""
+        if self.token is None:
+            self.token = self.session.liveliness().declare_token(keys.alive(self.run_id, self.role, self.node_id))
+
     # -- sending -------------------------------------------------------------------------------
 
     def publisher(self, key: str) -> zenoh.Publisher:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shlex
 import sys
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,7 @@ from typing import Any
 import click
 
 from qrts_swarm import __version__
+from qrts_swarm.bus.session import add_click_options
 from qrts_swarm.core.config import Config, ConfigError
 from qrts_swarm.core.tracks import TrackError, get_track
 
@@ -81,12 +83,14 @@ def cli() -> None:
 
 @cli.command()
 @config_options
-@click.option("--engine", type=click.Choice(["bus", "inprocess"]), default="inprocess", show_default=True,
+@click.option("--engine", type=click.Choice(["bus", "inprocess"]), default="bus", show_default=True,
               help="bus: every agent its own process on a Zenoh bus; inprocess: all in this process.")
 @click.option("--out", type=click.Path(file_okay=False), default="runs/latest", show_default=True,
               help="Run directory (run.json, summary.json, rewards, tables, plot).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def run(config_file, engine, out, quiet, **overrides) -> None:
+@click.option("--deadline", type=click.FloatRange(0.05, 600), default=2.0, show_default=True,
+              help="bus, lockstep: seconds a silent live member is waited for.")
+def run(config_file, engine, out, quiet, deadline, **overrides) -> None:
     """Train the swarm (the main job) and write the run directory."""
     cfg = load_config(config_file, overrides)
     if engine == "inprocess":
@@ -94,8 +98,104 @@ def run(config_file, engine, out, quiet, **overrides) -> None:
 
         summary = run_inprocess(cfg, Path(out), progress=not quiet)
     else:
-        fail("--engine bus is not built yet in this version; use --engine inprocess")
+        from qrts_swarm.nodes.launcher import run_bus
+
+        try:
+            summary = run_bus(cfg, Path(out), progress=not quiet, deadline_s=deadline)
+        except RuntimeError as exc:  # a node could not start (the message names the log file)
+            fail(str(exc))
     _print_summary(summary, out)
+
+
+def _node_options(f):
+    """--run and --deadline, shared by world/agent/coordinator."""
+    f = click.option("--deadline", type=click.FloatRange(0.05, 600), default=2.0, show_default=True,
+                     help="Lockstep: seconds a silent live member is waited for before the tick goes on.")(f)
+    return click.option("--run", "run_id", required=True, help="Run id (from run.json).")(f)
+
+
+def _checked_id(value: str, what: str) -> str:
+    from qrts_swarm.bus import keys
+
+    try:
+        return keys.check_id(value, what)
+    except keys.BadKey as exc:
+        fail(str(exc))
+    raise AssertionError("unreachable")
+
+
+def _serve(serve, *args, **kwargs) -> None:
+    """Run a node's loop; bus setup problems are one line, exit 2."""
+    from qrts_swarm.bus import BusError
+    from qrts_swarm.nodes.common import setup_logging
+
+    setup_logging()
+    try:
+        serve(*args, **kwargs)
+    except BusError as exc:
+        fail(str(exc))
+
+
+@cli.command()
+@config_options
+@_node_options
+@click.option("--out", type=click.Path(file_okay=False), default=None, help="Run directory (world.json/npz, stats).")
+@add_click_options
+def world(config_file, run_id, deadline, out, session_options, **overrides) -> None:
+    """The world server: robots, observations, actions, rewards (one process)."""
+    from qrts_swarm.nodes import world as node
+
+    cfg = load_config(config_file, overrides)
+    _serve(node.serve, cfg, _checked_id(run_id, "run id"), session_options, Path(out) if out else None,
+           deadline_s=deadline)
+
+
+@cli.command()
+@_node_options
+@click.option("--id", "agent_id", required=True, help="Agent id, e.g. a5 (a<k> uses random stream k).")
+@click.option("--out", type=click.Path(file_okay=False), default=None,
+              help="Run directory: checkpoints <out>/agents/<id>.npz (resumed on restart), stats.")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
+              help="Config (or run.json); default: asked from the world on the bus.")
+@click.option("--checkpoint-every", type=click.IntRange(0), default=1000, show_default=True,
+              help="Ticks between checkpoints (0: only at start and exit).")
+@add_click_options
+def agent(run_id, deadline, agent_id, out, config_file, checkpoint_every, session_options) -> None:
+    """One learning agent (Q_i), joining a live run."""
+    from qrts_swarm.nodes import agent as node
+
+    cfg = load_config(config_file, {}) if config_file else None
+    _serve(node.serve, cfg, _checked_id(run_id, "run id"), _checked_id(agent_id, "agent id"), session_options,
+           Path(out) if out else None, deadline_s=deadline, checkpoint_every=checkpoint_every)
+
+
+@cli.command()
+@_node_options
+@click.option("--out", type=click.Path(file_okay=False), default=None, help="Run directory (coordinator.npz, stats).")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False), required=True, help="Config (or run.json).")
+@click.option("--checkpoint-every", type=click.IntRange(0), default=1000, show_default=True,
+              help="Ticks between Q_sw checkpoints (0: only at exit).")
+@add_click_options
+def coordinator(run_id, deadline, out, config_file, checkpoint_every, session_options) -> None:
+    """The Q-RTS coordinator: keeps Q_sw (eq. 3) over every member's rows."""
+    from qrts_swarm.nodes import coordinator as node
+
+    cfg = load_config(config_file, {})
+    _serve(node.serve, cfg, _checked_id(run_id, "run id"), session_options, Path(out) if out else None,
+           deadline_s=deadline, checkpoint_every=checkpoint_every)
+
+
+@cli.command()
+@add_click_options
+def router(session_options) -> None:
+    """A Zenoh router (listens on --listen, default tcp/127.0.0.1:7447) until SIGINT/SIGTERM."""
+    from qrts_swarm.bus import BusError, run_router
+
+    try:
+        run_router(session_options, on_ready=lambda _s: click.echo(
+            f"router listening on {', '.join(session_options.listen) or 'tcp/127.0.0.1:7447'}", err=True))
+    except BusError as exc:
+        fail(str(exc))
 
 
 def _print_summary(summary: dict[str, Any], out: str) -> None:
@@ -104,6 +204,97 @@ def _print_summary(summary: dict[str, Any], out: str) -> None:
     for key in keys:
         click.echo(f"{key:>16}: {summary.get(key)}")
     click.echo(f"{'run directory':>16}: {out}")
+
+
+@cli.group()
+def experiment() -> None:
+    """The paper's experiments (Figs. 6-10, Table 2): figures and results.json."""
+
+
+def _experiment_command(name: str, summary: str) -> None:
+    @experiment.command(name, help=f"{summary}.", short_help=summary)
+    @click.option("--quick", is_flag=True, help="Smoke-test sizes (under 2 minutes on 2 cores), same pipeline.")
+    @click.option("--out", type=click.Path(file_okay=False), default=None,
+                  help="Output folder for the PNGs and results.json [default: runs/experiments/NAME].")
+    @click.option("--seed", type=int, default=0, show_default=True, help="Seed of every run.")
+    @click.option("--jobs", type=int, default=2, show_default=True, help="Worker processes (one core each).")
+    @click.option("--dry-run", is_flag=True, help="Print the runs and the estimated wall time; run nothing.")
+    @click.option("--quiet", is_flag=True, help="No progress bar.")
+    def command(quick, out, seed, jobs, dry_run, quiet) -> None:
+        from qrts_swarm.ops import experiments as ops
+
+        if jobs < 1:
+            fail(f"--jobs {jobs}: use at least 1 worker")
+        if seed < 0:
+            fail(f"--seed {seed}: use a non-negative integer")
+        out_dir = Path(out or f"runs/experiments/{name}")
+        if out_dir.exists() and not out_dir.is_dir():
+            fail(f"--out {out_dir}: is a file; pass a folder")
+        runs = ops.plan([name], ops.QUICK if quick else ops.FULL, seed)
+        if dry_run:
+            for spec in runs:
+                click.echo(f"{spec.name:>14}: {spec.agents} agent(s), D = {spec.step_delay}, {spec.track}, "
+                           f"{spec.ticks():,} ticks, ~{spec.estimated_s():,.0f} s")
+            click.echo(f"{'total':>14}: {sum(s.ticks() for s in runs):,} ticks, "
+                       f"~{ops.estimate_wall_s(runs, jobs) / 60:,.1f} min with {jobs} worker(s)")
+            return
+        command = " ".join(["qrts-swarm experiment", name, *(["--quick"] if quick else []), "--out",
+                            shlex.quote(str(out_dir)), "--seed", str(seed), "--jobs", str(jobs)])
+        results = ops.run_experiments([name], out_dir, quick=quick, seed=seed, jobs=jobs, progress=not quiet,
+                                      command=command)
+        for key in ("srp_final", "convergence_iteration", "full_run_estimate"):
+            if key in results:
+                click.echo(f"{key:>22}: {json.dumps(results[key])}")
+        click.echo(f"{'wall_s':>22}: {results['wall_s']}")
+        click.echo(f"{'results':>22}: {out_dir / 'results.json'}")
+
+
+def _register_experiments() -> None:
+    from qrts_swarm.ops.experiments import ALL, EXPERIMENTS
+
+    for name, exp in EXPERIMENTS.items():
+        _experiment_command(name, f"{exp.paper}: {exp.summary}")
+    _experiment_command(ALL, "Every experiment above, in parallel workers, largest run first")
+
+
+_register_experiments()
+
+
+@experiment.command("report")
+@click.option("--results", "results_file", type=click.Path(dir_okay=False), required=True,
+              help="results.json of an `experiment` run.")
+@click.option("--out", type=click.Path(dir_okay=False), default="docs/results.md", show_default=True,
+              help="Markdown page to write; its figures go to figures/ beside it.")
+def experiment_report(results_file, out) -> None:
+    """Write the results page (and redraw its figures) from a results.json."""
+    from qrts_swarm.ops.experiments import RESULTS_SCHEMA
+    from qrts_swarm.ops.report import write_report
+
+    try:
+        results = json.loads(Path(results_file).read_text())
+    except FileNotFoundError:
+        fail(f"--results {results_file}: no such file")
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        fail(f"--results {results_file}: not valid JSON ({exc})")
+    if not isinstance(results, dict) or results.get("schema") != RESULTS_SCHEMA:
+        fail(f"--results {results_file}: not a results.json of `qrts-swarm experiment` (schema {RESULTS_SCHEMA})")
+    click.echo(f"wrote {write_report(results, Path(out))}")
+
+
+@cli.command()
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object (machine info, medians/min/max, ratios).")
+@click.option("--quick", is_flag=True, help="Fewer repeats: about a minute for everything.")
+@click.option("--only", multiple=True, help="Run only this benchmark (repeatable): world_step, certificate, train, ...")
+def bench(as_json, quick, only) -> None:
+    """Benchmarks beside rps (the Robotarium simulator): world step, certificate, training throughput."""
+    from qrts_swarm.ops.bench import REGISTRY, format_report, run_benchmarks
+
+    unknown = [name for name in only if name not in REGISTRY]
+    if unknown:
+        fail(f"--only {unknown[0]}: unknown benchmark; choose from {', '.join(REGISTRY)}")
+    report = run_benchmarks(quick=quick, only=list(only),
+                            progress=None if as_json else lambda name: click.echo(f"running {name} ...", err=True))
+    click.echo(json.dumps(report) if as_json else format_report(report))
 
 
 def main() -> None:

@@ -40,6 +40,7 @@ distance (rps reuses a stale variable there).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -59,6 +60,9 @@ TIGHT_TOLERANCE = dict(eps_abs=1e-8, eps_rel=1e-8)
 _POLISH_SUCCEEDED = 1
 # Cost of one unit of slack squared, relative to the cost of changing a command by one unit squared.
 SLACK_WEIGHT = 1e4
+
+# Relative safety margin of the exact row screening of the robust certificate (see may_bind).
+SCREEN_MARGIN = 1e-9
 
 _SOLVED = osqp.SolverStatus.OSQP_SOLVED
 # +y, -y, +x, -x: rps's order of the four boundary rows of each robot
@@ -82,6 +86,14 @@ class CertificateStats:
 # ---------------------------------------------------------------------------------------------
 # Constraint rows (shared by every certificate)
 
+@functools.lru_cache(maxsize=64)
+def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(first, second): every pair i < j of n robots in rps's order (cached: the same every tick)."""
+    first, second = np.triu_indices(n, 1)
+    first.setflags(write=False), second.setflags(write=False)
+    return first, second
+
+
 def _distance_gradient(offsets: np.ndarray, input_maps: np.ndarray | None) -> np.ndarray:
     """d|e|^2/du for each row: 2 e^T G, (P, 2). offsets e (2, P); input_maps G (P, 2, 2) maps a robot's
     decision variable to its point's velocity (None: the variable is the point's velocity)."""
@@ -103,7 +115,7 @@ def _pair_rows(points: np.ndarray, input_maps: np.ndarray | None, barrier_gain: 
 
     Returns coefficients (P, 4) on [u_i, u_j] and bounds (P,), P = N(N-1)/2.
     """
-    first, second = np.triu_indices(points.shape[1], 1)
+    first, second = _pairs(points.shape[1])
     offsets = points[:, first] - points[:, second]
     maps_first = None if input_maps is None else input_maps[first]
     maps_second = None if input_maps is None else input_maps[second]
@@ -111,22 +123,36 @@ def _pair_rows(points: np.ndarray, input_maps: np.ndarray | None, barrier_gain: 
     return coefficients, _barrier_bound(offsets, barrier_gain, safety_radius)
 
 
-def _boundary_rows(points: np.ndarray, input_maps: np.ndarray | None, barrier_gain: float,
-                   safety_radius: float, boundary_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """rps's four rows per robot keeping points (2, N) inside the rectangle shrunk by R/2.
+def _boundary_rows(gaps: np.ndarray, input_maps: np.ndarray | None,
+                   barrier_gain: float) -> tuple[np.ndarray, np.ndarray]:
+    """rps's four rows per robot keeping its point inside the rectangle shrunk by R/2, from the
+    point's gaps (N, 4) to the sides (_boundary_gaps).
 
     Row +y reads  dy/dt <= 0.4 gain (y_max - R/2 - y)^3, and likewise -y, +x, -x.
     Returns coefficients (N, 4, 2) on u_k and bounds (N, 4).
     """
-    x_min, x_max, y_min, y_max = np.asarray(boundary_points, dtype=float)
-    x, y = points[0], points[1]
-    margin = safety_radius / 2
-    gaps = np.stack((y_max - margin - y, -y_min - margin + y, x_max - margin - x, -x_min - margin + x), axis=1)
     if input_maps is None:
-        coefficients = np.broadcast_to(_BOUNDARY_DIRECTIONS, (points.shape[1], 4, 2))
+        coefficients = np.broadcast_to(_BOUNDARY_DIRECTIONS, (gaps.shape[0], 4, 2))
     else:
         coefficients = np.einsum("dk,nkl->ndl", _BOUNDARY_DIRECTIONS, input_maps)
     return coefficients, 0.4 * barrier_gain * gaps**3
+
+
+def _shrunk_sides(boundary_points, safety_radius: float) -> np.ndarray:
+    """(4,) [y_max - R/2, -y_min - R/2, x_max - R/2, -x_min - R/2] of boundary_points [x_min, x_max, y_min, y_max]."""
+    x_min, x_max, y_min, y_max = np.asarray(boundary_points, dtype=float)
+    margin = safety_radius / 2
+    return np.array([y_max - margin, -y_min - margin, x_max - margin, -x_min - margin])
+
+
+# +y, -y, +x, -x sides: the coordinate each gap reads and its sign (gap = side - y, side + y, ...)
+_GAP_AXES = np.array([1, 1, 0, 0])
+_GAP_SIGNS = np.array([-1.0, 1.0, -1.0, 1.0])
+
+
+def _boundary_gaps(points: np.ndarray, sides: np.ndarray) -> np.ndarray:
+    """(N, 4) distance of points (2, N) to the +y, -y, +x, -x sides (_shrunk_sides): y_max - R/2 - y, ..."""
+    return sides + _GAP_SIGNS * points[_GAP_AXES].T
 
 
 # ---------------------------------------------------------------------------------------------
@@ -139,6 +165,37 @@ def _csc_pattern(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> 
     tagged.sort_indices()
     order = tagged.data.astype(np.int64) - 1
     return tagged, order
+
+
+class _Solver:
+    """One OSQP solver, set up through osqp.OSQP. The per-tick update and solve call its extension
+    object directly: the same C calls, in the same order, as OSQP.update / OSQP.solve, without their
+    ~40 us of Python per tick (an importlib lookup per update, a namespace of every info field per solve)."""
+
+    def __init__(self, hessian: sp.csc_matrix, q, matrix: sp.csc_matrix, lower, upper):
+        self.osqp = osqp.OSQP()
+        self.osqp.setup(P=sp.triu(hessian, format="csc"), q=q, A=matrix, l=lower, u=upper, **OSQP_SETTINGS)
+        self._solver = self.osqp._solver
+        self._infinity = self.osqp.constant("OSQP_INFTY")
+
+    def update(self, q: np.ndarray, upper: np.ndarray, matrix_values: np.ndarray) -> None:
+        self._solver.update_data_vec(q=q, l=None, u=np.minimum(upper, self._infinity))  # as OSQP.update
+        self._solver.update_data_mat(P_x=None, P_i=None, A_x=matrix_values, A_i=None)
+
+    def run(self) -> np.ndarray | None:
+        """Solve; if polishing did not succeed, the ADMM answer is only 1e-5 accurate: continue it to 1e-8.
+        Returns the primal solution, or None unless solved."""
+        self._solver.solve()
+        info = self._solver.info
+        if info.status_val == _SOLVED and info.status_polish != _POLISH_SUCCEEDED:
+            self.osqp.update_settings(**TIGHT_TOLERANCE)
+            self._solver.solve()
+            self.osqp.update_settings(eps_abs=OSQP_SETTINGS["eps_abs"], eps_rel=OSQP_SETTINGS["eps_rel"])
+        return np.array(self._solver.solution.x) if self._solver.info.status_val == _SOLVED else None
+
+    def restart(self, n_vars: int, n_rows: int) -> None:
+        """An infeasible run leaves diverging iterates: do not warm-start the next call from them."""
+        self._solver.warm_start(np.zeros(n_vars), np.zeros(n_rows))
 
 
 class _FixedProblem:
@@ -175,46 +232,47 @@ class _FixedProblem:
             own_columns(obstacle_robot), own_columns(boundary_robot), np.arange(self.n_box),
         ))
         self.A, self.order = _csc_pattern(self.rows, self.cols, (self.n_rows, self.n_vars))
+        n_general_nonzeros = self.rows.size - self.n_box
+        # where each non-box row starts in our row-major data vector (for np.add.reduceat)
+        self.row_starts = np.flatnonzero(np.diff(self.rows[:n_general_nonzeros], prepend=-1))
+        self.general_cols = self.cols[:n_general_nonzeros]
         self.box_limit = box_limit
         self.lower = np.full(self.n_rows, -np.inf)
         self.upper_box = np.array([]) if box_limit is None else np.full(self.n_box, box_limit)
+        self.box_data = np.ones(self.n_box)  # the box rows' coefficients (identity)
         if box_limit is not None:
             self.lower[self.n_rows - self.n_box:] = -box_limit
         self.hessian = sp.kron(sp.identity(n_robots), sp.csc_matrix(2.0 * cost_block), format="csc")
+        self.hessian_block = 2.0 * np.asarray(cost_block, dtype=float)
         self.slack_penalty = SLACK_WEIGHT * np.trace(cost_block) / 2
-        self.solver: osqp.OSQP | None = None
-        self.slack_solver: osqp.OSQP | None = None
+        self.solver: _Solver | None = None
+        self.slack_solver: _Solver | None = None
         self._slack_order: np.ndarray | None = None
 
-    def _setup(self, matrix: sp.csc_matrix, hessian: sp.csc_matrix, q, lower, upper) -> osqp.OSQP:
-        solver = osqp.OSQP()
-        solver.setup(P=sp.triu(hessian, format="csc"), q=q, A=matrix, l=lower, u=upper, **OSQP_SETTINGS)
-        return solver
+    def row_values(self, data: np.ndarray, u_flat: np.ndarray) -> np.ndarray:
+        """a_r . u of every non-box row: the sparse product A u summed in its own order (by column),
+        so each value is bit for bit A @ u (up to the sign of a zero), without rebuilding A."""
+        return np.add.reduceat(data[: self.general_cols.size] * u_flat[self.general_cols], self.row_starts)
 
-    @staticmethod
-    def _run(solver: osqp.OSQP):
-        """Solve; if polishing did not succeed, the ADMM answer is only 1e-5 accurate: continue it to 1e-8."""
-        result = solver.solve(raise_error=False)
-        if result.info.status_val == _SOLVED and result.info.status_polish != _POLISH_SUCCEEDED:
-            solver.update_settings(**TIGHT_TOLERANCE)
-            result = solver.solve(raise_error=False)
-            solver.update_settings(eps_abs=OSQP_SETTINGS["eps_abs"], eps_rel=OSQP_SETTINGS["eps_rel"])
-        return result
+    def linear_cost(self, u_flat: np.ndarray) -> np.ndarray:
+        """q = -H u_hat for the block-diagonal H, in the sparse product's order (from 0.0, column by
+        column), so q is bit for bit -(self.hessian @ u_flat)."""
+        u = u_flat.reshape(-1, 2)
+        h = self.hessian_block
+        return -(0.0 + u[:, :1] * h[:, 0] + u[:, 1:] * h[:, 1]).ravel()
 
     def solve(self, data: np.ndarray, upper: np.ndarray, q: np.ndarray) -> np.ndarray | None:
         """The exact optimum (n_vars,) for row data (nonzeros in our order) and upper bounds, or None."""
         matrix_values = data[self.order]
         if self.solver is None:  # set up with real data: OSQP's scaling is computed here
             self.A.data = matrix_values
-            self.solver = self._setup(self.A, self.hessian, q, self.lower, upper)
+            self.solver = _Solver(self.hessian, q, self.A, self.lower, upper)
         else:
-            self.solver.update(q=q, u=upper, Ax=matrix_values)
-        result = self._run(self.solver)
-        if result.info.status_val == _SOLVED:
-            return np.array(result.x[: self.n_vars])
-        # an infeasible run leaves diverging iterates: do not warm-start the next call from them
-        self.solver.warm_start(x=np.zeros(self.n_vars), y=np.zeros(self.n_rows))
-        return None
+            self.solver.update(q, upper, matrix_values)
+        solution = self.solver.run()
+        if solution is None:
+            self.solver.restart(self.n_vars, self.n_rows)
+        return solution
 
     def solve_with_slack(self, data: np.ndarray, upper: np.ndarray, q: np.ndarray) -> np.ndarray | None:
         """The same QP with a_r . u - s_r <= b_r, s >= 0 on each collision row and slack_penalty * s^2."""
@@ -227,18 +285,17 @@ class _FixedProblem:
             matrix, self._slack_order = _csc_pattern(rows, cols, (self.n_rows + n_slack, self.n_vars + n_slack))
             matrix.data = slack_data[self._slack_order]
             hessian = sp.block_diag((self.hessian, 2 * self.slack_penalty * sp.identity(n_slack)), format="csc")
-            self.slack_solver = self._setup(matrix, hessian, np.concatenate((q, np.zeros(n_slack))),
-                                            np.concatenate((self.lower, np.zeros(n_slack))),
-                                            np.concatenate((upper, np.full(n_slack, np.inf))))
+            self.slack_solver = _Solver(hessian, np.concatenate((q, np.zeros(n_slack))), matrix,
+                                        np.concatenate((self.lower, np.zeros(n_slack))),
+                                        np.concatenate((upper, np.full(n_slack, np.inf))))
         else:
-            self.slack_solver.update(q=np.concatenate((q, np.zeros(n_slack))),
-                                     u=np.concatenate((upper, np.full(n_slack, np.inf))),
-                                     Ax=slack_data[self._slack_order])
-        result = self._run(self.slack_solver)
-        if result.info.status_val == _SOLVED:
-            return np.array(result.x[: self.n_vars])
-        self.slack_solver.warm_start(x=np.zeros(self.n_vars + n_slack), y=np.zeros(self.n_rows + n_slack))
-        return None
+            self.slack_solver.update(np.concatenate((q, np.zeros(n_slack))),
+                                     np.concatenate((upper, np.full(n_slack, np.inf))), slack_data[self._slack_order])
+        solution = self.slack_solver.run()
+        if solution is None:
+            self.slack_solver.restart(self.n_vars + n_slack, self.n_rows + n_slack)
+            return None
+        return solution[: self.n_vars]
 
 
 class _SafetyQP:
@@ -253,6 +310,11 @@ class _SafetyQP:
         self.box_limit = box_limit
         self.stats = CertificateStats()
         self._problems: dict[tuple[int, int], _FixedProblem] = {}
+
+    def count_screened(self) -> None:
+        """A caller proved, without calling the QP, that u_hat satisfies every row (and returns it)."""
+        self.stats.calls += 1
+        self.stats.skipped_feasible += 1
 
     def __call__(self, u_hat: np.ndarray, collision_coefficients: list[np.ndarray],
                  collision_bounds: list[np.ndarray], boundary_coefficients: np.ndarray | None = None,
@@ -275,29 +337,25 @@ class _SafetyQP:
         if boundary_coefficients is not None:
             coefficients.append(np.reshape(boundary_coefficients, (-1, 2)))
             bounds.append(np.ravel(boundary_bounds))
-        row_data = np.concatenate([c.ravel() for c in coefficients] + [np.ones(2 * n_robots if self.box_limit else 0)])
-        upper = np.concatenate(bounds)
-        if not (np.all(np.isfinite(row_data)) and np.all(np.isfinite(upper)) and np.all(np.isfinite(u_flat))):
-            self.stats.failed += 1
-            return np.zeros_like(u_hat, dtype=float), "failed"
-
         problem = self._problems.get((n_robots, n_obstacles))
         if problem is None:
             rows_per_robot = 0 if boundary_coefficients is None else 4
             problem = _FixedProblem(n_robots, n_obstacles, rows_per_robot, self.box_limit, self.cost_block)
             self._problems[(n_robots, n_obstacles)] = problem
+        row_data = np.concatenate([c.ravel() for c in coefficients] + [problem.box_data])
+        upper = np.concatenate(bounds)
+        if not (np.isfinite(row_data).all() and np.isfinite(upper).all() and np.isfinite(u_flat).all()):
+            self.stats.failed += 1
+            return np.zeros_like(u_hat, dtype=float), "failed"
 
         # Exactness shortcut: if u_hat satisfies every row, the zero-cost point u_hat is the optimum.
-        problem.A.data = row_data[problem.order]
-        row_values = problem.A @ u_flat
-        n_general = upper.size
-        box_ok = self.box_limit is None or np.all(np.abs(u_flat) <= self.box_limit)
-        if box_ok and np.all(row_values[:n_general] <= upper):
+        box_ok = self.box_limit is None or (np.abs(u_flat) <= self.box_limit).all()
+        if box_ok and (problem.row_values(row_data, u_flat) <= upper).all():
             self.stats.skipped_feasible += 1
             return np.array(u_hat, dtype=float), "skipped"
 
         upper_all = np.concatenate((upper, problem.upper_box))
-        q = -(problem.hessian @ u_flat)
+        q = problem.linear_cost(u_flat)
         solution = problem.solve(row_data, upper_all, q)
         outcome = "solved"
         if solution is None:
@@ -327,14 +385,14 @@ def _check_certificate_arguments(barrier_gain, safety_radius, magnitude_limit=0.
 
 def _single_integrator_certificate(barrier_gain, safety_radius, magnitude_limit, boundary_points):
     _check_certificate_arguments(barrier_gain, safety_radius, magnitude_limit)
+    sides = None if boundary_points is None else _shrunk_sides(boundary_points, safety_radius)
     qp = _SafetyQP(cost_block=np.eye(2))
 
     def f(dxi, x):
         """dxi (2, N) m/s nominal velocities, x (2, N) m positions -> (2, N) m/s safe velocities."""
         dxi = limit_magnitude(dxi, magnitude_limit)
         pair_coefficients, pair_bounds = _pair_rows(x, None, barrier_gain, safety_radius)
-        boundary = (None, None) if boundary_points is None else _boundary_rows(
-            x, None, barrier_gain, safety_radius, boundary_points)
+        boundary = (None, None) if sides is None else _boundary_rows(_boundary_gaps(x, sides), None, barrier_gain)
         return qp(dxi, [pair_coefficients], [pair_bounds], *boundary)[0]
 
     f.stats = qp.stats
@@ -398,6 +456,7 @@ def _differential_drive_certificate(disturbance, wheel_vel_limit, base_length, w
     if not (disturbance >= 0 and wheel_vel_limit > 0 and base_length > 0 and wheel_radius > 0 and projection_distance > 0):
         raise ValueError("disturbance must be >= 0; wheel_vel_limit, base_length, wheel_radius, "
                          "projection_distance must be positive")
+    sides = None if boundary_points is None else _shrunk_sides(boundary_points, safety_radius)
     l = projection_distance
     wheels_to_unicycle = np.array([[wheel_radius / 2, wheel_radius / 2],
                                    [-wheel_radius / base_length, wheel_radius / base_length]])  # D
@@ -406,12 +465,37 @@ def _differential_drive_certificate(disturbance, wheel_vel_limit, base_length, w
     qp = _SafetyQP(cost_block=weighted.T @ weighted, box_limit=float(wheel_vel_limit))
     wheel_inside_limit = wheel_vel_limit * (1 - 1e-9)
 
+    # Exact screening. A row a . phi <= b holds for every phi in the wheel box |phi| <= L (L the wheel
+    # limit) iff L |a|_1 <= b. With G_k = M_k D = R(theta_k) diag(1, l) D and e' = R(theta_k)^T e,
+    # |e^T G_k|_1 = max(r |e'_1|, 2 r l |e'_2| / base) <= r kappa |e|, kappa = max(1, 2 l / base). So
+    #   a pair row (a = [-2 e^T G_i, 2 e^T G_j], b = gain h^3 - d |a|_1) holds on the whole box
+    #   if (L + d) 4 r kappa |e| <= gain h^3, h > 0;
+    #   a boundary row (a = dir^T G_k, |dir| = 1, b = 0.4 gain gap^3) if L r kappa <= 0.4 gain gap^3.
+    # If every row passes and u_hat is in the box, u_hat is feasible: it is the optimum (cost 0), and
+    # the full check would have said so too. SCREEN_MARGIN dwarfs the ~1e-15 relative rounding of
+    # the full check, so a screened row also passes it in floating point.
+    kappa = max(1.0, 2 * l / base_length)
+    pair_reach = (wheel_vel_limit + disturbance) * 4 * wheel_radius * kappa * (1 + SCREEN_MARGIN)
+    boundary_reach = wheel_vel_limit * wheel_radius * kappa * (1 + SCREEN_MARGIN)
+
+    def may_bind(points: np.ndarray, gaps: np.ndarray | None) -> bool:
+        """False only if no pair or boundary row can bind anywhere in the wheel box (bound above)."""
+        # (the left sides are positive, so each test also requires gap > 0, h > 0)
+        if gaps is not None and not (boundary_reach <= 0.4 * barrier_gain * gaps**3).all():
+            return True
+        first, second = _pairs(points.shape[1])
+        offsets = points[:, first] - points[:, second]
+        distance2 = np.einsum("kp,kp->p", offsets, offsets)
+        return not (pair_reach * np.sqrt(distance2) <= barrier_gain * (distance2 - safety_radius**2)**3).all()
+
     def with_worst_disturbance(coefficients, bounds):
         # rows read -h_dot <= gain h^3 + min over the box corners (+-d, +-d) of h_dot . delta
         return coefficients, bounds - disturbance * np.abs(coefficients).sum(axis=1)
 
-    def robust_barriers(dxu, x, obstacles=np.empty(0)):
-        """dxu (2, N) [v; w] nominal, x (3, N) poses, obstacles (2, M) m points -> (2, N) safe [v; w]."""
+    def robust_barriers(dxu, x, obstacles=np.empty(0), *, screening=True):
+        """dxu (2, N) [v; w] nominal, x (3, N) poses, obstacles (2, M) m points -> (2, N) safe [v; w].
+
+        screening=False builds and checks every row even when none can bind (the reference for tests)."""
         n_robots = dxu.shape[1]
         cos_h, sin_h = np.cos(x[2]), np.sin(x[2])
         points = x[:2] + l * np.vstack((cos_h, sin_h))
@@ -420,19 +504,24 @@ def _differential_drive_certificate(disturbance, wheel_vel_limit, base_length, w
         rotations[:, 0, 0], rotations[:, 0, 1] = cos_h, -l * sin_h
         rotations[:, 1, 0], rotations[:, 1, 1] = sin_h, l * cos_h
         input_maps = rotations @ wheels_to_unicycle
+        wheels_hat = unicycle_to_wheels @ dxu
+        n_obstacles = obstacles.shape[1] if obstacles.size else 0
+        gaps = None if sides is None else _boundary_gaps(points, sides)
+        if (screening and not n_obstacles and (np.abs(wheels_hat) <= wheel_vel_limit).all()
+                and not may_bind(points, gaps)):
+            qp.count_screened()
+            return np.array(dxu, dtype=float)
         coefficients, bounds = [], []
         c, b = with_worst_disturbance(*_pair_rows(points, input_maps, barrier_gain, safety_radius))
         coefficients.append(c), bounds.append(b)
-        n_obstacles = obstacles.shape[1] if obstacles.size else 0
         if n_obstacles:
             robot = np.repeat(np.arange(n_robots), n_obstacles)
             offsets = points[:, robot] - np.tile(obstacles, n_robots)
             c, b = with_worst_disturbance(-_distance_gradient(offsets, input_maps[robot]),
                                           _barrier_bound(offsets, barrier_gain, safety_radius))
             coefficients.append(c), bounds.append(b)
-        boundary = (None, None) if boundary_points is None else _boundary_rows(
-            points, input_maps, barrier_gain, safety_radius, boundary_points)
-        wheels, outcome = qp(unicycle_to_wheels @ dxu, coefficients, bounds, *boundary, n_obstacles=n_obstacles)
+        boundary = (None, None) if gaps is None else _boundary_rows(gaps, input_maps, barrier_gain)
+        wheels, outcome = qp(wheels_hat, coefficients, bounds, *boundary, n_obstacles=n_obstacles)
         if outcome == "skipped":
             return np.array(dxu, dtype=float)  # exactly the nominal command, no round trip through D
         # the solver may end 1e-9 over an active wheel limit; keep the round trip through (v, w) and

@@ -71,6 +71,19 @@ class World:
         return self.track.sample_pose(self.rng, self.n, where=self.cfg.reset, arena=self.cfg.robot.arena,
                                       spacing=self.cfg.avoidance.nearby_distance)
 
+    def add_robot(self, rng: np.random.Generator, tries: int = 200) -> int:
+        """Add a robot mid-run (a late agent) at a random pose clear of the others; returns its index."""
+        spacing = self.cfg.avoidance.nearby_distance
+        for _ in range(tries):
+            pose = self.track.sample_pose(rng, 1, where=self.cfg.reset, arena=self.cfg.robot.arena)
+            if self.n == 0 or np.hypot(*(self.poses[:2] - pose[:2])).min() > spacing:
+                break
+        self.poses = np.hstack((self.poses, pose))
+        self.avoiding_ticks = np.append(self.avoiding_ticks, 0)
+        self.n += 1
+        self._obs = None
+        return self.n - 1
+
     def observe(self) -> Observation:
         """The observation of the current poses (computed once per tick)."""
         if self._obs is None:

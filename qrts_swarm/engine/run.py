@@ -18,6 +18,9 @@ from qrts_swarm.engine import rundir
 from qrts_swarm.engine.train import TrainResult, train
 
 
+POSE_EVERY = 10  # ticks between recorded poses: a 1M-tick run keeps 100k samples, 1.2 MB per robot
+
+
 def new_run_id() -> str:
     return time.strftime("r%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
 
@@ -59,10 +62,12 @@ def summarize(result: TrainResult, *, run_id: str, engine: str, members: list[di
 
 
 def write_results(out: Path, result: TrainResult, summary: dict[str, Any]) -> None:
-    """Everything but run.json: summary, rewards, tables and the MCR plot."""
+    """Everything but run.json: summary, rewards, tables, poses (if recorded) and the MCR plot."""
     meta = {"run_id": summary["run_id"], "ticks": result.ticks, "config": result.config.to_dict()}
     rundir.save_tables(out / "tables.npz", result.q_swarm, meta, q_local=result.q_local)
     rundir.write_rewards(out / "rewards.npz", result.rewards, result.inside)
+    if result.pose_samples is not None:
+        rundir.write_poses(out / "poses.npz", result.pose_samples, result.pose_every, result.avoiding)
     if result.ticks:
         rundir.write_mcr_plot(out / "mcr.png", {f"{result.config.agents} agent(s)": mcr(result.rewards)},
                               f"MCR, {result.config.agents} agent(s), {result.config.aggregation}",
@@ -85,7 +90,7 @@ def run_inprocess(cfg: Config, out: Path, *, run_id: str | None = None, progress
     previous = signal.signal(signal.SIGINT, on_sigint)
     try:
         with _progress(progress, cfg.episodes * cfg.iterations) as report:
-            result = train(cfg, on_progress=report, stop=lambda: interrupted["flag"])
+            result = train(cfg, pose_every=POSE_EVERY, on_progress=report, stop=lambda: interrupted["flag"])
     finally:
         signal.signal(signal.SIGINT, previous)
     members = [{"id": f"a{i}", "joined_tick": 0, "left_tick": result.ticks} for i in range(cfg.agents)]

@@ -4,6 +4,7 @@
     summary.json    at the end: the figures of the run (SUMMARY_SCHEMA)
     rewards.npz     per-iteration rewards (T, A) and inside flags (T, A)
     tables.npz      q (S, 3) the swarm table, q_local (A, S, 3), meta (a JSON string)
+    poses.npz       poses (T', 3, A) float32 every `every`-th tick, avoiding (T', A) (write_poses)
     mcr.png         the MCR curve (movmean-smoothed)
 
 Every file is written to a temporary file in the same folder, fsynced, then renamed, so a crash
@@ -28,6 +29,10 @@ SUMMARY_SCHEMA = "qrts-swarm/summary/1"
 TABLES_SCHEMA = "qrts-swarm/tables/1"
 
 
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+
+
 class CheckpointError(ValueError):
     """A table file is missing, corrupt or of the wrong shape; the message names the file."""
 
@@ -37,6 +42,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the file the mode open() would
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -104,6 +110,29 @@ def write_rewards(path: str | Path, rewards: np.ndarray, inside: np.ndarray) -> 
     buf = io.BytesIO()
     np.savez_compressed(buf, rewards=rewards, inside=inside)
     atomic_write_bytes(path, buf.getvalue())
+
+
+def write_poses(path: str | Path, poses: np.ndarray, every: int, avoiding: np.ndarray) -> None:
+    """poses.npz: poses (T', 3, A) float32 at ticks 0, every, 2*every, ...; avoiding (T', A) bool,
+    True where the robot was in collision avoidance at any tick of the `every` ticks from that sample."""
+    starts = np.arange(0, len(avoiding), every)
+    avoided = np.logical_or.reduceat(avoiding, starts, axis=0) if len(avoiding) else np.zeros((0,) + avoiding.shape[1:], bool)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, poses=np.asarray(poses, dtype=np.float32), every=np.int64(every), avoiding=avoided)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_poses(path: str | Path) -> tuple[np.ndarray, int, np.ndarray]:
+    """(poses (T', 3, A) float32, every, avoiding (T', A) bool) of a poses.npz; CheckpointError if unreadable."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return np.array(data["poses"]), int(data["every"]), np.array(data["avoiding"], dtype=bool)
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: no poses file; runs record poses.npz since the render command "
+                              "existed: re-run with `qrts-swarm run`") from None
+    except Exception as exc:
+        raise CheckpointError(f"{path}: not a readable poses file ({type(exc).__name__}: {exc})") from None
 
 
 def smoothing_window(n_agents: int, n_ticks: int) -> int:

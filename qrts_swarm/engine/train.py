@@ -48,6 +48,8 @@ class TrainResult:
     wall_s: float
     ticks: int
     poses: np.ndarray | None = None  # (T, 3, A) when record_poses
+    pose_samples: np.ndarray | None = None  # (ceil(T / pose_every), 3, A) float32, ticks 0, k, 2k, ...
+    pose_every: int = 0
     extra: dict = field(default_factory=dict)
 
 
@@ -100,6 +102,7 @@ def train(
     q_init: np.ndarray | None = None,
     track_schedule: dict[int, Track] | None = None,
     record_poses: bool = False,
+    pose_every: int = 0,
     on_episode: Callable[[int, "TrainResult"], None] | None = None,
     on_progress: Callable[[int, float], None] | None = None,
     stop: Callable[[], bool] | None = None,
@@ -108,6 +111,8 @@ def train(
 
     q_init (S, 3) or (A, S, 3) warm-starts the agents (evaluation of a trained table);
     track_schedule maps a global tick to a track switched in at that tick (dynamic track);
+    record_poses keeps every tick's poses (T, 3, A); pose_every = k > 0 keeps every k-th tick's as
+    float32 (pose_samples), so a 1M-tick run's memory stays bounded;
     on_episode(episode, partial_result) is called after each episode; on_progress(tick, mcr) every
     PROGRESS_EVERY ticks with the MCR of those ticks; stop() is checked every
     tick and ends the run early, keeping what was learned.
@@ -122,6 +127,7 @@ def train(
     inside = np.zeros((n_ticks, n_agents), dtype=bool)
     avoiding = np.zeros((n_ticks, n_agents), dtype=bool)
     poses = np.zeros((n_ticks, 3, n_agents)) if record_poses else None
+    samples = np.zeros((-(-n_ticks // pose_every), 3, n_agents), np.float32) if pose_every > 0 else None
     start, tick = time.perf_counter(), 0
     for episode in range(cfg.episodes):
         obs = world.reset()
@@ -136,6 +142,8 @@ def train(
             rewards[tick], inside[tick], avoiding[tick] = learners.rewards, obs.inside, obs.nearby
             if poses is not None:
                 poses[tick] = obs.poses
+            if samples is not None and tick % pose_every == 0:
+                samples[tick // pose_every] = obs.poses
             obs = world.step(actions)
             tick += 1
             if on_progress is not None and tick % PROGRESS_EVERY == 0:
@@ -143,10 +151,11 @@ def train(
             if stop is not None and stop():
                 break
         if on_episode is not None:
-            on_episode(episode, _result(cfg, learners, swarm, world, rewards, inside, avoiding, poses, start, tick))
+            on_episode(episode, _result(cfg, learners, swarm, world, rewards, inside, avoiding, poses, start, tick,
+                                         samples, pose_every))
         if stop is not None and stop():
             break
-    return _result(cfg, learners, swarm, world, rewards, inside, avoiding, poses, start, tick)
+    return _result(cfg, learners, swarm, world, rewards, inside, avoiding, poses, start, tick, samples, pose_every)
 
 
 def _broadcast(q_init: np.ndarray | None, n_agents: int) -> np.ndarray | None:
@@ -161,7 +170,8 @@ def _broadcast(q_init: np.ndarray | None, n_agents: int) -> np.ndarray | None:
     return q_init.copy()
 
 
-def _result(cfg, learners, swarm, world, rewards, inside, avoiding, poses, start, tick) -> TrainResult:
+def _result(cfg, learners, swarm, world, rewards, inside, avoiding, poses, start, tick,
+            samples=None, pose_every=0) -> TrainResult:
     return TrainResult(
         config=cfg,
         q_local=learners.q_local.copy(),
@@ -174,4 +184,6 @@ def _result(cfg, learners, swarm, world, rewards, inside, avoiding, poses, start
         wall_s=time.perf_counter() - start,
         ticks=tick,
         poses=None if poses is None else poses[:tick],
+        pose_samples=None if samples is None else samples[:-(-tick // pose_every)],
+        pose_every=pose_every,
     )

@@ -1,0 +1,248 @@
+"""One agent: owns Q_i, learns from the world's ticks, shares the rows it changes, acts.
+
+    qrts-swarm agent --run R --id a5 --connect tcp/127.0.0.1:PORT [--out DIR] [--config FILE]
+
+One tick t, as engine.train does it for every agent at once:
+  observe (eq. 2 update with the current Q_sw view) -> `q_rows` t (always one message: the barrier)
+  -> coordinator: wait for `qsw_rows` t and apply it | p2p: wait for every live listed peer's
+  `q_rows` t and recompute the changed rows of the own view (eq. 3) | independent: no wait
+  -> decide -> `act` t (with the recorded reward).
+Start: Q_i from <out>/agents/<id>.npz if it belongs to this run, else the swarm table (coordinator:
+`qsw/table`; p2p: eq. 3 over the peers' `q/<peer>/table`), else zeros. Checkpoints every
+--checkpoint-every ticks and at exit.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from qrts_swarm.bus import Bus, Inbox, Membership, SessionOptions, keys
+from qrts_swarm.core.config import Config
+from qrts_swarm.core.learner import Learners
+from qrts_swarm.core.qrts import swarm_aggregate
+from qrts_swarm.engine import rundir
+from qrts_swarm.nodes.common import (DEFAULT_DEADLINE_S, POLL_S, MemberTables, NodeRuntime, agent_index,
+                                     fetch_config, run_q_bound)
+
+log = logging.getLogger("qrts_swarm.nodes.agent")
+COORDINATOR_ID = "coordinator"
+CHECKPOINT_EVERY = 1000
+NO_ROWS = np.zeros(0, dtype=np.int64)
+
+
+def checkpoint_path(out: Path, agent_id: str) -> Path:
+    return out / "agents" / f"{agent_id}.npz"
+
+
+def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, out: Path | None, *,
+          deadline_s: float = DEFAULT_DEADLINE_S, checkpoint_every: int = CHECKPOINT_EVERY) -> int:
+    """Run until SIGINT/SIGTERM; returns the ticks this agent took part in."""
+    bus = Bus.open(opts, run_id, "agent", agent_id, token=False)
+    node = NodeRuntime(bus, out)
+    ticks_done = 0
+    try:
+        if cfg is None:
+            cfg = fetch_config(bus)
+            if cfg is None:
+                log.error("%s: no world answered on %s; pass --config or start the world first",
+                          agent_id, keys.config(run_id))
+                return 0
+        bus.q_bound = run_q_bound(cfg)
+        mode = cfg.aggregation
+        box = Inbox()
+        bus.subscribe(keys.tick(run_id), "tick", box)
+        if mode == "coordinator":
+            bus.subscribe(keys.qsw(run_id), "qsw_rows", box)
+        elif mode == "p2p":
+            bus.subscribe(keys.q_rows_all(run_id), "q_rows", box)
+        membership = Membership(bus)
+
+        q_init, source, table_tick, q_swarm, peers = _warm_start(bus, cfg, agent_id, out)
+        learners = Learners(cfg, [agent_index(agent_id)], cfg.seed, q_init=q_init)
+        q_own = learners.q_local[0]
+        state = {"tick": table_tick}
+        bus.serve(keys.q_table(run_id, agent_id), "table",
+                  lambda: {"tick": state["tick"], "owner": agent_id, "q": q_own.copy()})
+        if mode == "coordinator":
+            view = np.array(q_swarm if q_swarm is not None else learners.q_local[0])
+            swarm = None
+        elif mode == "p2p":
+            swarm = MemberTables()
+            for peer, table in peers.items():
+                swarm.add(peer, table)
+            swarm.add(agent_id, q_own)
+            view = swarm.view
+        else:
+            swarm, view = None, learners.q_local  # Q' = Q_i: plain Q-learning
+        bus.declare_token()
+
+        def save(tick: int, why: str) -> None:
+            if out is not None:
+                rundir.save_tables(checkpoint_path(out, agent_id), q_own,
+                                   {"run_id": run_id, "id": agent_id, "tick": tick, "source": why})
+
+        save(table_tick, source)
+        log.info("%s: started from %s (tick %d), aggregation %s", agent_id, source, table_tick, mode)
+        act_key, rows_key = keys.act(run_id, agent_id), keys.q_rows(run_id, agent_id)
+        bus.publisher(act_key), bus.publisher(rows_key)
+        loop = _Loop(box, membership, node, agent_id, deadline_s)
+        episode = None
+        while not node.stop.is_set():
+            message = loop.next_tick()
+            if message is None:
+                continue
+            t = message["tick"]
+            try:
+                me = message["agents"].index(agent_id)
+            except ValueError:
+                continue  # not (yet) in the lockstep
+            if message["episode"] != episode:
+                learners.reset_episode()
+                episode = message["episode"]
+            in_range = message["in_range"][me] if "in_range" in message else None
+            members = message["agents"]
+
+            def apply(m: dict) -> None:  # a row message of this tick or an older one
+                if m["kind"] == "qsw_rows":
+                    view[m["states"]] = m["values"]
+                elif m["agent"] != agent_id and (in_range is None or _in_range(in_range, members, m["agent"])):
+                    swarm.set_rows(m["agent"], m["states"], m["values"])
+
+            loop.apply_stashed(t - 1, apply)
+            if swarm is not None:
+                swarm.refresh()
+            sl = slice(me, me + 1)
+            changed = learners.observe(message["distances"][sl], message["inside"][sl], message["nearby"][sl], view)
+            states = NO_ROWS if changed[0] < 0 else changed
+            bus.put(rows_key, "q_rows", tick=t, agent=agent_id, states=states, values=q_own[states])
+            if mode == "coordinator":
+                loop.barrier(t, {COORDINATOR_ID}, "coordinator", apply, lambda m: COORDINATOR_ID)
+            elif mode == "p2p":
+                swarm.set_rows(agent_id, states, q_own[states])
+                loop.barrier(t, set(members) - {agent_id}, "agent", apply, lambda m: m["agent"])
+                swarm.refresh()
+            actions = learners.decide(view, message["training"])
+            bus.put(act_key, "act", tick=t, agent=agent_id, action=int(actions[0]),
+                    reward=float(learners.rewards[0]))
+            ticks_done += 1
+            state["tick"] = t + 1
+            if checkpoint_every and ticks_done % checkpoint_every == 0:
+                save(t + 1, "periodic")
+            node.tick_done(t + 1, reward=float(learners.rewards[0]), late=loop.late, missed=loop.missed)
+        save(state["tick"], "exit")
+    finally:
+        node.finish({"ticks": ticks_done})
+    return ticks_done
+
+
+def _in_range(in_range_row: np.ndarray, members: list[str], sender: str) -> bool:
+    try:
+        return bool(in_range_row[members.index(sender)])
+    except ValueError:
+        return False
+
+
+def _warm_start(bus: Bus, cfg: Config, agent_id: str, out: Path | None):
+    """(q_init (S, 3) or None, source, tick, coordinator's Q_sw or None, peers' tables {id: (S, 3)})."""
+    run_id = bus.run_id
+    q_swarm, swarm_tick = None, 0
+    if cfg.aggregation == "coordinator":
+        replies = bus.get(keys.qsw_table(run_id), "table", timeout=2.0)
+        if replies:
+            q_swarm, swarm_tick = np.array(replies[0][1]["q"]), replies[0][1]["tick"]
+    peers = _peer_tables(bus, agent_id, cfg)
+    if out is not None and checkpoint_path(out, agent_id).exists():
+        try:
+            q, meta, _ = rundir.load_tables(checkpoint_path(out, agent_id))
+            if meta.get("run_id") == run_id:
+                return q, "checkpoint", int(meta.get("tick", 0)), q_swarm, peers
+            log.info("%s: %s is from run %s, not this one; not resuming", agent_id,
+                     checkpoint_path(out, agent_id), meta.get("run_id"))
+        except rundir.CheckpointError as exc:
+            log.warning("%s: %s; starting from the swarm table", agent_id, exc)
+    if q_swarm is not None:
+        return q_swarm, "swarm", swarm_tick, q_swarm, peers
+    if peers:
+        return swarm_aggregate(np.stack(list(peers.values()))), "peers", 0, None, peers
+    return None, "zeros", 0, None, peers
+
+
+def _peer_tables(bus: Bus, agent_id: str, cfg: Config) -> dict[str, np.ndarray]:
+    if cfg.aggregation != "p2p":
+        return {}
+    replies = bus.get(keys.q_table_all(bus.run_id), "table", timeout=2.0)
+    return {m["owner"]: np.array(m["q"]) for _, m in replies if m["owner"] != agent_id}
+
+
+class _Loop:
+    """The agent's inbox: ticks in order, row messages of a tick not yet reached kept aside."""
+
+    def __init__(self, box: Inbox, membership: Membership, node: NodeRuntime, agent_id: str, deadline_s: float):
+        self.box, self.membership, self.node = box, membership, node
+        self.agent_id, self.deadline_s = agent_id, deadline_s
+        self.current = -1
+        self.stash: list[dict] = []  # row messages of future ticks
+        self.next: dict | None = None  # a tick that arrived while waiting at a barrier
+        self.late = self.missed = 0
+
+    def next_tick(self) -> dict | None:
+        if self.next is not None:
+            message, self.next = self.next, None
+        else:
+            item = self.box.get(0.25)
+            if item is None:
+                return None
+            message = item[1]
+        if message["kind"] != "tick":
+            self.stash.append(message)
+            return None
+        if message["tick"] <= self.current:
+            return None
+        self.current = message["tick"]
+        return message
+
+    def apply_stashed(self, upto: int, apply) -> None:
+        keep = []
+        for message in self.stash:
+            (apply(message) if message["tick"] <= upto else keep.append(message))
+        self.stash = keep
+
+    def barrier(self, tick: int, senders: set[str], role: str, apply, sender_of) -> None:
+        """Apply row messages until every live sender's message of `tick` is in (or deadline / newer tick)."""
+        keep = []
+        for message in self.stash:
+            if message["tick"] <= tick:
+                apply(message)
+                if message["tick"] == tick:
+                    senders.discard(sender_of(message))
+            else:
+                keep.append(message)
+        self.stash = keep
+        deadline = time.monotonic() + self.deadline_s
+        while senders and not self.node.stop.is_set():
+            item = self.box.get(POLL_S)
+            if item is None:
+                senders &= set(self.membership.ids(role))
+                if time.monotonic() > deadline:
+                    self.missed += 1
+                    return
+                continue
+            message = item[1]
+            if message["kind"] == "tick":
+                if message["tick"] > tick:  # the world moved on without us
+                    self.next = message
+                    self.missed += 1
+                    return
+                continue
+            if message["tick"] > tick:
+                self.stash.append(message)
+                continue
+            apply(message)
+            if message["tick"] == tick:
+                senders.discard(sender_of(message))
+            else:
+                self.late += 1

@@ -1,0 +1,164 @@
+"""What every node process shares: stop on SIGINT/SIGTERM, metrics once a second, the final stats file,
+the swarm table over members' rows, and how a node learns the run's Config.
+
+    node = NodeRuntime(bus, out)              # installs the signal handlers
+    while not node.stop.is_set():
+        ...
+        node.tick_done(t, reward=...)         # publishes `metrics` about once a second
+    node.finish(extra)                        # writes <out>/nodes/<role>-<id>.json, closes the session
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+import zlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from qrts_swarm.bus import Bus, keys
+from qrts_swarm.bus.codec import q_bound
+from qrts_swarm.core.config import Config
+from qrts_swarm.core.qrts import swarm_aggregate
+from qrts_swarm.core.reward import reward_bound
+from qrts_swarm.core.state import N_ACTIONS, N_STATES
+from qrts_swarm.engine import rundir
+
+log = logging.getLogger("qrts_swarm.nodes")
+METRICS_EVERY_S = 1.0
+POLL_S = 0.02  # how long a barrier wait blocks before it re-checks liveliness and the deadline
+DEFAULT_DEADLINE_S = 2.0  # lockstep: a silent live member is skipped after this long
+CONFIG_REQUEST = "config"  # request id of the world's `reply` on keys.config(run)
+
+
+def setup_logging() -> None:
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s: %(message)s")
+    sys.setswitchinterval(0.0005)  # Zenoh's callback threads hand messages over sooner (measured: see report)
+
+
+def run_q_bound(cfg: Config) -> float:
+    return q_bound(reward_bound(cfg.reward), cfg.learning.gamma)
+
+
+def agent_index(agent_id: str) -> int:
+    """The agent's random-stream index: "a5" -> 5 (as in the in-process engine); other ids hash above 10**6."""
+    if agent_id[:1] == "a" and agent_id[1:].isdigit():
+        return int(agent_id[1:])
+    return 1_000_000 + zlib.crc32(agent_id.encode()) % 1_000_000
+
+
+def config_as_data(cfg: Config) -> dict[str, Any]:
+    """Config.to_dict() as plain JSON data (tuples -> lists), fit for a `reply` result map."""
+    return json.loads(json.dumps(cfg.to_dict()))
+
+
+def fetch_config(bus: Bus, timeout: float = 3.0) -> Config | None:
+    """The run's Config from the world's config queryable, or None if nobody answers."""
+    for _, message in bus.get(keys.config(bus.run_id), "reply", timeout=timeout):
+        if message.get("ok") and isinstance(message.get("result"), dict):
+            return Config.from_dict(message["result"]).validate()
+    return None
+
+
+class NodeRuntime:
+    """The loop's stop flag (set by SIGINT/SIGTERM), periodic metrics and the stats file at exit."""
+
+    def __init__(self, bus: Bus, out: Path | None):
+        self.bus, self.out = bus, out
+        self.stop = threading.Event()
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, lambda *_: self.stop.set())
+        self.started = time.monotonic()
+        self._last_metrics = 0.0
+        self._last_tick, self._ticks_at_last = 0, 0
+        self._metrics_key = keys.metrics(bus.run_id, bus.role, bus.node_id)
+        self._host, self._pid = socket.gethostname(), os.getpid()
+
+    def tick_done(self, tick: int, **figures: float) -> None:
+        """Publish `metrics` if a second has passed since the last ones."""
+        now = time.monotonic()
+        if now - self._last_metrics >= METRICS_EVERY_S:
+            self.publish_metrics(tick, now, **figures)
+
+    def publish_metrics(self, tick: int, now: float | None = None, **figures: float) -> None:
+        now = time.monotonic() if now is None else now
+        elapsed = now - self._last_metrics if self._last_metrics else now - self.started
+        rate = (tick - self._ticks_at_last) / elapsed if elapsed > 0 else 0.0
+        self._last_metrics, self._ticks_at_last = now, tick
+        stats = self.bus.stats()
+        totals = {f"{name}_{d}": sum(v[field] for v in stats[d].values())
+                  for d in ("in", "out") for name, field in (("msgs", "messages"), ("bytes", "bytes"))}
+        fields = {k: v for k, v in figures.items() if v is not None and np.isfinite(v)}
+        try:
+            self.bus.put(self._metrics_key, "metrics", time=time.time(), role=self.bus.role, id=self.bus.node_id,
+                         pid=self._pid, host=self._host, tick=int(tick), ticks_per_s=round(rate, 1),
+                         rejected=sum(stats["rejected"].values()), **totals, **fields)
+        except Exception:  # metrics are best effort; the loop must go on
+            log.exception("%s/%s: cannot publish metrics", self.bus.role, self.bus.node_id)
+
+    def finish(self, extra: dict[str, Any] | None = None) -> None:
+        """Write <out>/nodes/<role>-<id>.json (bus stats + `extra`) and close the session."""
+        try:
+            if self.out is not None:
+                record = {"stats": self.bus.stats(), "pid": self._pid, **(extra or {})}
+                rundir.write_json(self.out / "nodes" / f"{self.bus.role}-{self.bus.node_id}.json", record)
+        finally:
+            self.bus.close()
+
+
+class MemberTables:
+    """Every member's latest Q table and the swarm table over them, eq. 3 recomputed on the rows that change.
+
+    The same rule as engine.train.SwarmTable (view[rows] = swarm_aggregate(q_local[:, rows])), over
+    the rows members sent instead of tables in memory. A member joins with a zero table unless one is
+    given: a zero table never changes eq. 3's result, so joining alone does not move Q_sw.
+    """
+
+    def __init__(self, capacity: int = 8):
+        self.ids: list[str] = []
+        self.index: dict[str, int] = {}
+        self.tables = np.zeros((capacity, N_STATES, N_ACTIONS))
+        self.view = np.zeros((N_STATES, N_ACTIONS))
+        self._dirty = np.zeros(N_STATES, dtype=bool)
+        self.lock = threading.Lock()  # queries read view/tables from Zenoh's thread
+
+    def add(self, member: str, table: np.ndarray | None = None) -> int:
+        if member in self.index:
+            return self.index[member]
+        n = len(self.ids)
+        if n == self.tables.shape[0]:
+            self.tables = np.concatenate([self.tables, np.zeros_like(self.tables)])
+        self.ids.append(member)
+        self.index[member] = n
+        if table is not None:
+            self.tables[n] = table
+            self.view[:] = swarm_aggregate(self.tables[:n + 1])  # a whole table joined: every row may move
+        return n
+
+    def set_rows(self, member: str, states: np.ndarray, values: np.ndarray) -> None:
+        if states.size:
+            self.tables[self.add(member), states] = values
+            self._dirty[states] = True
+
+    def refresh(self) -> np.ndarray:
+        """Recompute the rows set since the last refresh; return them (sorted)."""
+        rows = np.flatnonzero(self._dirty)
+        if rows.size:
+            self._dirty[rows] = False
+            self.view[rows] = swarm_aggregate(self.tables[:len(self.ids), rows])
+        return rows
+
+    def table_of(self, member: str) -> np.ndarray | None:
+        i = self.index.get(member)
+        return None if i is None else self.tables[i]
+
+    def members(self) -> np.ndarray:
+        return self.tables[:len(self.ids)]

@@ -1,0 +1,247 @@
+"""The world server: owns the robots, publishes every member agent's observation each tick, applies
+their actions, steps the core World (avoidance, certificate, wheel clip, Euler), and records rewards.
+
+    qrts-swarm world --run R --out DIR --config DIR/run.json --connect tcp/127.0.0.1:PORT
+
+Lockstep: after `tick` t, wait for `act` t from every live member (a token that vanishes drops the
+member at once; a silent one is skipped after --deadline, keeping its last command). Realtime: a
+fixed 30 Hz; an action that misses its tick applies on the next one (the tick counts as late).
+A new agent token joins the lockstep SETTLE_S later (its subscriptions have reached every node by
+then), on a robot added at a random free pose (or its old robot if it rejoins).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from qrts_swarm.bus import Bus, Inbox, Membership, SessionOptions, keys
+from qrts_swarm.core.config import Config
+from qrts_swarm.core.state import STRAIGHT
+from qrts_swarm.core.streams import world_rng
+from qrts_swarm.core.world import World
+from qrts_swarm.engine import rundir
+from qrts_swarm.nodes.common import (CONFIG_REQUEST, DEFAULT_DEADLINE_S, POLL_S, NodeRuntime, agent_index,
+                                     config_as_data, run_q_bound)
+
+log = logging.getLogger("qrts_swarm.nodes.world")
+WORLD_ID = "world"
+REALTIME_HZ = 30.0
+SETTLE_S = 0.3  # declarations travel in ms; this margin makes "token seen" imply "subscribers known"
+START_TIMEOUT_S = 60.0
+
+
+def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
+          deadline_s: float = DEFAULT_DEADLINE_S, start_timeout_s: float = START_TIMEOUT_S) -> int:
+    """Run the world until cfg.episodes x cfg.iterations ticks or a stop signal; returns the ticks run."""
+    bus = Bus.open(opts, run_id, "world", WORLD_ID, q_bound=run_q_bound(cfg), token=False)
+    node = NodeRuntime(bus, out)
+    acts = Inbox()
+    bus.subscribe(keys.act_all(run_id), "act", acts)
+    bus.serve(keys.config(run_id), "reply", lambda: {"request_id": CONFIG_REQUEST, "ok": True,
+                                                     "result": config_as_data(cfg)})
+    membership = Membership(bus)
+    bus.declare_token()
+    tick_key = keys.tick(run_id)
+    bus.publisher(tick_key)
+    record = _Record(cfg.episodes * cfg.iterations)
+    tick = 0
+    try:
+        if not _wait_to_start(cfg, membership, node, start_timeout_s):
+            return 0
+        initial = sorted(membership.ids("agent"), key=agent_index)
+        world = World(cfg, len(initial), world_rng(cfg.seed))
+        robots = {agent: i for i, agent in enumerate(initial)}  # agent id -> robot index
+        lockstep = list(initial)  # members of the next tick, in robot order
+        for agent in initial:
+            record.join(agent, robots[agent], 0)
+        join_rng = np.random.default_rng([cfg.seed, 7])  # poses of late robots; leaves the world's stream alone
+        seen_at: dict[str, float] = {}
+        last_actions = np.full(len(initial), STRAIGHT, dtype=np.int64)
+        period = 1.0 / REALTIME_HZ
+        clock_start = time.monotonic()
+        for episode in range(cfg.episodes):
+            obs = world.reset()
+            for _ in range(cfg.iterations):
+                if node.stop.is_set():
+                    break
+                lockstep, grew = _update_members(membership, lockstep, robots, seen_at, world, join_rng,
+                                                    record, tick)
+                if grew:
+                    last_actions = np.concatenate((last_actions, np.full(world.n - len(last_actions), STRAIGHT)))
+                    obs = world.observe()
+                idx = np.fromiter((robots[a] for a in lockstep), dtype=np.int64, count=len(lockstep))
+                fields = dict(tick=tick, episode=episode, training=True, agents=lockstep,
+                              distances=obs.distances[idx], inside=obs.inside[idx], nearby=obs.nearby[idx],
+                              poses=obs.poses[:, idx])
+                if cfg.aggregation == "p2p" and cfg.comm_range > 0:
+                    xy = fields["poses"][:2]  # the same in-range rule as engine.train.SwarmTable
+                    fields["in_range"] = np.hypot(xy[0][:, None] - xy[0], xy[1][:, None] - xy[1]) <= cfg.comm_range
+                bus.put(tick_key, "tick", **fields)
+                until = clock_start + (tick + 1) * period if cfg.clock == "realtime" else None
+                _collect_acts(acts, tick, lockstep, robots, last_actions, record, membership, node,
+                              deadline_s, until)
+                record.observe(tick, idx, obs.inside[idx], obs.nearby[idx])
+                obs = world.step(last_actions)
+                tick += 1
+                node.tick_done(tick, episode=episode, members=len(lockstep), mcr=record.recent_mcr(),
+                               late_ticks=record.late_ticks, deadline_misses=record.deadline_misses)
+            if node.stop.is_set():
+                break
+        record.finish(tick)
+        if out is not None:
+            record.write(out, tick, world, time.monotonic() - clock_start)
+        node.publish_metrics(tick, done=1, mcr=record.recent_mcr())
+        log.info("world: %d ticks, %d late, %d deadline misses", tick, record.late_ticks, record.deadline_misses)
+    finally:
+        node.finish({"ticks": tick, "late_ticks": record.late_ticks, "deadline_misses": record.deadline_misses})
+    return tick
+
+
+def _wait_to_start(cfg: Config, membership: Membership, node: NodeRuntime, timeout: float) -> bool:
+    """Every planned agent (and the coordinator) present, then SETTLE_S for their declarations to spread."""
+    deadline = time.monotonic() + timeout
+    needed = [("agent", cfg.agents)] + ([("coordinator", 1)] if cfg.aggregation == "coordinator" else [])
+    for role, count in needed:
+        while not membership.wait_for(role, count, timeout=0.2):
+            if node.stop.is_set() or time.monotonic() > deadline:
+                log.error("world: %s %s(s) did not join within %.0f s; stopping", count, role, timeout)
+                return False
+    node.stop.wait(SETTLE_S)
+    return not node.stop.is_set()
+
+
+def _update_members(membership, lockstep, robots, seen_at, world, join_rng, record, tick):
+    """Drop members whose token vanished; add tokens seen SETTLE_S ago (a robot each). -> (lockstep, robot added)."""
+    alive = set(membership.ids("agent"))
+    kept = [a for a in lockstep if a in alive]
+    for agent in set(lockstep) - alive:
+        record.leave(agent, tick)
+        log.info("world: %s left at tick %d", agent, tick)
+    now = time.monotonic()
+    grew = False
+    for agent in sorted(alive - set(kept), key=agent_index):
+        if now - seen_at.setdefault(agent, now) < SETTLE_S:
+            continue
+        seen_at.pop(agent)
+        if agent not in robots:
+            robots[agent] = world.add_robot(join_rng)
+            grew = True
+        kept.append(agent)
+        record.join(agent, robots[agent], tick)
+        log.info("world: %s joined at tick %d on robot %d", agent, tick, robots[agent])
+    for agent in list(seen_at):
+        if agent not in alive:
+            seen_at.pop(agent)
+    kept.sort(key=lambda a: robots[a])
+    return kept, grew
+
+
+def _collect_acts(acts, tick, lockstep, robots, last_actions, record, membership, node, deadline_s, until):
+    """Wait for act(tick) from every live member (lockstep) or until `until` (realtime)."""
+    waiting = set(lockstep)
+    deadline = time.monotonic() + deadline_s
+    while waiting and not node.stop.is_set():
+        now = time.monotonic()
+        if until is not None and now >= until:
+            record.late_ticks += 1
+            return
+        item = acts.get(POLL_S if until is None else max(0.0, min(POLL_S, until - now)))
+        if item is not None:
+            message = item[1]
+            agent = message["agent"]
+            if agent not in robots:
+                continue
+            last_actions[robots[agent]] = message["action"]  # a late action applies on the next tick
+            if message["tick"] == tick and agent in waiting:
+                waiting.discard(agent)
+                record.reward(tick, robots[agent], message.get("reward"))
+            elif message["tick"] < tick:
+                record.late_acts += 1
+            continue
+        waiting &= set(membership.ids("agent"))
+        if until is None and time.monotonic() > deadline:
+            record.deadline_misses += len(waiting)
+            log.warning("world: tick %d: no action from %s within %.1f s", tick, sorted(waiting), deadline_s)
+            return
+    if until is not None:  # all in early: keep the 30 Hz pace
+        node.stop.wait(max(0.0, until - time.monotonic()))
+
+
+class _Record:
+    """Per-tick, per-robot figures (rewards from the agents' acts) and who was a member when."""
+
+    def __init__(self, ticks: int):
+        self.ticks = ticks
+        self.rewards = np.full((ticks, 8), np.nan)
+        self.inside = np.zeros((ticks, 8), dtype=bool)
+        self.avoiding = np.zeros((ticks, 8), dtype=bool)
+        self.present = np.zeros((ticks, 8), dtype=bool)
+        self.robot_ids: dict[int, str] = {}
+        self.members: list[dict] = []
+        self.late_ticks = self.late_acts = self.deadline_misses = 0
+        self._recent: list[float] = []
+
+    def _fit(self, robot: int) -> None:
+        while robot >= self.rewards.shape[1]:
+            grow = self.rewards.shape[1]
+            self.rewards = np.hstack((self.rewards, np.full((self.ticks, grow), np.nan)))
+            for name in ("inside", "avoiding", "present"):
+                setattr(self, name, np.hstack((getattr(self, name), np.zeros((self.ticks, grow), dtype=bool))))
+
+    def join(self, agent: str, robot: int, tick: int) -> None:
+        self._fit(robot)
+        self.robot_ids[robot] = agent
+        self.members.append({"id": agent, "robot": robot, "joined_tick": tick, "left_tick": None})
+
+    def leave(self, agent: str, tick: int) -> None:
+        for member in self.members:
+            if member["id"] == agent and member["left_tick"] is None:
+                member["left_tick"], member["left"] = tick, "token gone"
+
+    def finish(self, tick: int) -> None:
+        for member in self.members:
+            if member["left_tick"] is None:
+                member["left_tick"], member["left"] = tick, "end"
+
+    def reward(self, tick: int, robot: int, value: float | None) -> None:
+        if value is not None:
+            self.rewards[tick, robot] = value
+            self._recent.append(value)
+
+    def observe(self, tick: int, idx: np.ndarray, inside: np.ndarray, nearby: np.ndarray) -> None:
+        self.present[tick, idx] = True
+        self.inside[tick, idx] = inside
+        self.avoiding[tick, idx] = nearby
+
+    def recent_mcr(self) -> float | None:
+        value = float(np.mean(self._recent)) if self._recent else None
+        self._recent.clear()
+        return value
+
+    def write(self, out: Path, ticks: int, world: World, wall_s: float) -> None:
+        n = len(self.robot_ids)
+        buf = io.BytesIO()
+        np.savez(buf, rewards=self.rewards[:ticks, :n], inside=self.inside[:ticks, :n],
+                 avoiding=self.avoiding[:ticks, :n], present=self.present[:ticks, :n])
+        rundir.atomic_write_bytes(out / "world.npz", buf.getvalue())
+        rundir.write_json(out / "world.json", {
+            "ticks": ticks, "wall_s": round(wall_s, 3), "robot_ids": [self.robot_ids[i] for i in range(n)],
+            "members": self.members, "violations": world.violations.to_dict(),
+            "certificate": world.avoidance.stats.to_dict(), "late_ticks": self.late_ticks,
+            "late_acts": self.late_acts, "deadline_misses": self.deadline_misses})
+
+
+def load_record(out: Path) -> tuple[dict, dict[str, np.ndarray]] | None:
+    """(world.json, world.npz arrays) of a run directory, or None if the world wrote none."""
+    try:
+        meta = json.loads((out / "world.json").read_text())
+        with np.load(out / "world.npz") as data:
+            return meta, {k: np.array(data[k]) for k in data.files}
+    except (OSError, ValueError):
+        return None

@@ -1,0 +1,111 @@
+"""`qrts-swarm export-robotarium`: one self-contained Python script the Robotarium accepts, carrying
+a trained table.
+
+    script = robotarium_script(q, agents=4, iterations=5000, track="ellipse", source="runs/x/tables.npz")
+    export_robotarium(Path("runs/x/tables.npz"), agents=4, out=Path("qrts_robotarium.py"))
+
+The script is robotarium_template.py with its `__NAME__` placeholders replaced by Python literals
+(repr of floats, so the table and the borders are carried exactly); everything it computes is
+taken from the same Config and Track the engine trains with. It imports only rps and numpy.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from qrts_swarm.core.config import Config
+from qrts_swarm.core.state import N_ACTIONS, N_STATES
+from qrts_swarm.core.streams import world_rng
+from qrts_swarm.core.tracks import get_track
+from qrts_swarm.engine import rundir
+
+TEMPLATE = Path(__file__).with_name("robotarium_template.py")
+PLACEHOLDER = re.compile(r"__[A-Z][A-Z0-9_]*[A-Z0-9]__")
+DEFAULT_ITERATIONS = 5000  # one of the paper's simulations: 165 s on the testbed
+
+
+def _rows(array: np.ndarray, per_line: int, indent: str = "    ") -> str:
+    """A 2-D array as a bracketed Python literal, `per_line` rows a line, floats as exact reprs."""
+    rows = [f"[{', '.join(repr(float(v)) for v in row)}]" for row in np.asarray(array, dtype=np.float64)]
+    lines = [", ".join(rows[i:i + per_line]) for i in range(0, len(rows), per_line)]
+    return "[\n" + ",\n".join(indent + line for line in lines) + ",\n]"
+
+
+def _table(q: np.ndarray) -> str:
+    """The Q table, one state a line with its index, so a reader can find a row."""
+    lines = [f"    [{', '.join(repr(float(v)) for v in row)}],  # {s}" for s, row in enumerate(q)]
+    return "[\n" + "\n".join(lines) + "\n]"
+
+
+def robotarium_script(q: np.ndarray, *, agents: int, iterations: int = DEFAULT_ITERATIONS,
+                      track: str | None = None, cfg: Config | None = None, seed: int = 0,
+                      source: str = "a table") -> str:
+    """The script's text for table q (162, 3) on `agents` robots; cfg gives every other constant."""
+    cfg = (cfg or Config()).replace(agents=agents, **({"track": track} if track else {})).validate()
+    q = np.asarray(q, dtype=np.float64)
+    if q.shape != (N_STATES, N_ACTIONS):
+        raise ValueError(f"table has shape {q.shape}; expected ({N_STATES}, {N_ACTIONS})")
+    if iterations < 1:
+        raise ValueError(f"iterations {iterations}: use at least 1")
+    the_track = get_track(cfg.track)
+    robot, sensors, avoidance = cfg.robot, cfg.sensors, cfg.avoidance
+    # Start inside the track and clear of each other, so the run begins with the learned policy.
+    poses = the_track.sample_pose(world_rng(seed), agents, where="track", arena=robot.arena,
+                                  spacing=avoidance.nearby_distance * 1.2)
+    values = {
+        "TITLE": f"qrts-swarm on the Robotarium: {agents} robot(s) following the track {the_track.name!r}",
+        "SOURCE": source,
+        "Q_SHA256": rundir.q_swarm_sha256(q),
+        "TRACK_NAME": the_track.name,
+        "N_ROBOTS": repr(agents),
+        "ITERATIONS": repr(int(iterations)),
+        "SEED": repr(int(seed)),
+        "INITIAL_POSES": _rows(poses, 1),
+        "ARENA": repr(tuple(float(v) for v in robot.arena)),
+        "WHEEL_RADIUS": repr(robot.wheel_radius),
+        "BASE_LENGTH": repr(robot.base_length),
+        "MAX_WHEEL_SPEED": repr(robot.max_wheel_speed),
+        "LINEAR_SPEED": repr(robot.linear_speed),
+        "ANGULAR_SPEED": repr(robot.angular_speed),
+        "SENSOR_ANGLES_DEG": repr(list(sensors.angles_deg)),
+        "MAX_RANGE": repr(sensors.max_range),
+        "NEAR": repr(sensors.near),
+        "MID": repr(sensors.mid),
+        "STEP_DELAY": repr(cfg.learning.step_delay),
+        "FAR_AWAY_SEARCH": repr(cfg.learning.far_away_search),
+        "NEARBY_DISTANCE": repr(avoidance.nearby_distance),
+        "GOAL_DISTANCE": repr(avoidance.goal_distance),
+        "VELOCITY_LIMIT": repr(avoidance.velocity_magnitude_limit),
+        "BARRIER_GAIN": repr(avoidance.barrier_gain),
+        "SAFETY_RADIUS": repr(avoidance.safety_radius),
+        "PROJECTION_DISTANCE": repr(avoidance.projection_distance),
+        "DISTURBANCE": repr(avoidance.disturbance),
+        "INNER": _rows(the_track.inner, 3),
+        "OUTER": _rows(the_track.outer, 3),
+        "Q_TABLE": _table(q),
+    }
+    text = PLACEHOLDER.sub(lambda m: values[m.group(0)[2:-2]] if m.group(0)[2:-2] in values else m.group(0),
+                           TEMPLATE.read_text())
+    left = sorted({m for m in PLACEHOLDER.findall(text) if m[2:-2].isupper() and m != "__main__"})
+    if left:
+        raise AssertionError(f"robotarium_template.py has placeholders the exporter does not fill: {left}")
+    return text
+
+
+def export_robotarium(q_file: Path, *, agents: int, out: Path, iterations: int = DEFAULT_ITERATIONS,
+                      track: str | None = None, seed: int = 0) -> Path:
+    """Write the script for the table in q_file (a tables.npz); CheckpointError if unreadable.
+
+    Without `track`, the track the table was trained on (its metadata), else the default.
+    """
+    q, meta, _ = rundir.load_tables(q_file)
+    trained = meta.get("config", {}) if isinstance(meta.get("config"), dict) else {}
+    cfg = Config.from_dict(trained) if trained else Config()
+    text = robotarium_script(q, agents=agents, iterations=iterations, track=track, cfg=cfg, seed=seed,
+                             source=str(q_file))
+    compile(text, str(out), "exec")  # never write a script the Robotarium would reject as invalid Python
+    rundir.atomic_write_bytes(out, text.encode())
+    return out
