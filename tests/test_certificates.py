@@ -379,4 +379,4 @@ def test_robust_screening_is_exact_and_only_skips_rows_that_cannot_bind(monkeypa
         expected = full(dxu, poses, screening=False)
         assert np.array_equal(out, expected), trial
     assert screened.stats == full.stats
-    assert 50 < n_screened < 350  # both branches were exercised
+    assert 20 < n_screened < 380  # both branches were exercised

@@ -16,6 +16,7 @@ no offset, which is RobotConfig(collision_distance=0.11, collision_offset=0.0).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -77,6 +78,12 @@ def unicycle_step(poses: np.ndarray, velocities: np.ndarray, robot: RobotConfig)
     return new
 
 
+@functools.lru_cache(maxsize=64)
+def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every pair i < j of n robots (cached: the same every tick)."""
+    return np.triu_indices(n, 1)
+
+
 def count_violations(poses: np.ndarray, robot: RobotConfig,
                      actuator_violation: np.ndarray | None = None) -> Violations:
     """The Robotarium's checks on one tick: poses (3, N) before the step, flags (N,) from clip_wheel_speeds.
@@ -91,7 +98,7 @@ def count_violations(poses: np.ndarray, robot: RobotConfig,
     boundary = np.count_nonzero((x < x_min) | (x > x_max) | (y < y_min) | (y > y_max))
     cx = x + robot.collision_offset * np.cos(heading)
     cy = y + robot.collision_offset * np.sin(heading)
-    distance = np.hypot(cx[:, None] - cx[None, :], cy[:, None] - cy[None, :])  # (N, N)
-    collision = np.count_nonzero(np.triu(distance <= robot.collision_distance, k=1))
+    first, second = _pairs(len(x))
+    collision = np.count_nonzero(np.hypot(cx[first] - cx[second], cy[first] - cy[second]) <= robot.collision_distance)
     actuator = int(actuator_violation is not None and bool(np.any(actuator_violation)))
     return Violations(int(boundary), int(collision), actuator)
