@@ -115,8 +115,11 @@ def write_rewards(path: str | Path, rewards: np.ndarray, inside: np.ndarray) -> 
 def write_poses(path: str | Path, poses: np.ndarray, every: int, avoiding: np.ndarray) -> None:
     """poses.npz: poses (T', 3, A) float32 at ticks 0, every, 2*every, ...; avoiding (T', A) bool,
     True where the robot was in collision avoidance at any tick of the `every` ticks from that sample."""
-    starts = np.arange(0, len(avoiding), every)
-    avoided = np.logical_or.reduceat(avoiding, starts, axis=0) if len(avoiding) else np.zeros((0,) + avoiding.shape[1:], bool)
+    avoiding = np.asarray(avoiding, dtype=bool)
+    if len(avoiding):
+        avoided = np.logical_or.reduceat(avoiding, np.arange(0, len(avoiding), every), axis=0)
+    else:
+        avoided = np.zeros((0,) + avoiding.shape[1:], dtype=bool)
     buf = io.BytesIO()
     np.savez_compressed(buf, poses=np.asarray(poses, dtype=np.float32), every=np.int64(every), avoiding=avoided)
     atomic_write_bytes(path, buf.getvalue())

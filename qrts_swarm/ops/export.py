@@ -87,9 +87,8 @@ def robotarium_script(q: np.ndarray, *, agents: int, iterations: int = DEFAULT_I
         "OUTER": _rows(the_track.outer, 3),
         "Q_TABLE": _table(q),
     }
-    text = PLACEHOLDER.sub(lambda m: values[m.group(0)[2:-2]] if m.group(0)[2:-2] in values else m.group(0),
-                           TEMPLATE.read_text())
-    left = sorted({m for m in PLACEHOLDER.findall(text) if m[2:-2].isupper() and m != "__main__"})
+    text = PLACEHOLDER.sub(lambda m: values.get(m.group(0)[2:-2], m.group(0)), TEMPLATE.read_text())
+    left = sorted(set(PLACEHOLDER.findall(text)))
     if left:
         raise AssertionError(f"robotarium_template.py has placeholders the exporter does not fill: {left}")
     return text

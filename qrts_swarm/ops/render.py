@@ -23,7 +23,7 @@ from matplotlib.path import Path as MplPath
 
 from qrts_swarm.core.config import RobotConfig
 from qrts_swarm.core.metrics import mcr, srp_per_episode
-from qrts_swarm.core.tracks import Track, get_track
+from qrts_swarm.core.tracks import Track, TrackError, get_track
 from qrts_swarm.engine import rundir
 
 FRAME_SIZE = (6.4, 4.4)  # inches: the 3.2 x 2 m arena plus a margin and a title
@@ -117,13 +117,17 @@ class RunData:
             meta = json.loads((self.run / "run.json").read_text())
             self.config = meta["config"]
             self.run_id = meta.get("run_id", self.run.name)
+            self.iterations = int(self.config["iterations"])
+            self.arena = tuple(self.config.get("robot", {}).get("arena", RobotConfig().arena))
+            track = self.config["track"]
         except FileNotFoundError:
             raise RenderError(f"{self.run}: no run.json; pass the directory a `qrts-swarm run --out` wrote") from None
-        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError, AttributeError) as exc:
             raise RenderError(f"{self.run / 'run.json'}: not a run.json ({type(exc).__name__}: {exc})") from None
-        self.track = get_track(self.config["track"])
-        self.arena = tuple(self.config.get("robot", {}).get("arena", RobotConfig().arena))
-        self.iterations = int(self.config["iterations"])
+        try:
+            self.track = get_track(track)
+        except TrackError as exc:
+            raise RenderError(f"{self.run / 'run.json'}: its track cannot be loaded: {exc}") from None
 
     def poses(self) -> tuple[np.ndarray, int, np.ndarray]:
         try:
@@ -159,8 +163,8 @@ def trajectories_png(data: RunData, out: Path) -> Path:
     last = episode.max()
     n = poses.shape[2]
     colours = _colours(n)
-    fig = new_figure((7.2, 5.0))
-    ax = fig.add_axes((0.01, 0.01, 0.98, 0.9))
+    fig = new_figure((7.2, 5.2))
+    ax = fig.add_axes((0.01, 0.08, 0.98, 0.85))
     draw_arena(ax, data.track, data.arena)
     earlier, final = np.where(episode[:, None, None] < last, broken, np.nan), np.where(
         episode[:, None, None] == last, broken, np.nan)
@@ -175,7 +179,7 @@ def trajectories_png(data: RunData, out: Path) -> Path:
     episodes = int(last) + 1
     ax.set_title(f"{data.run_id}: {n} robot(s), {data.config['track']}, {episodes} episode(s) "
                  f"(last in colour), poses every {every} ticks", fontsize=9)
-    ax.legend(loc="upper right", fontsize=7, ncol=min(n + 1, 5), framealpha=0.8)
+    fig.legend(loc="lower center", fontsize=7, ncol=min(n + 1, 6), frameon=False)
     _save_png(fig, out)
     return out
 
@@ -248,8 +252,9 @@ def render_run(run: Path, out: Path, *, gif: Path | None = None, mcr_out: Path |
                results_out: Path | None = None) -> list[Path]:
     """Draw what is asked of run directory `run`; returns the files written.
 
-    out: the trajectories PNG; gif: the animation; mcr_out / srp_out: the curves; results (a
-    parsed results.json of `qrts-swarm experiment`) -> the paper's figures into results_out.
+    out: the trajectories PNG; gif: the animation; mcr_out / srp_out: the curves (SRP needs a
+    whole episode); results (a parsed results.json of `qrts-swarm experiment`) -> the paper's
+    figures into results_out (default: beside out).
     """
     data = RunData(run)
     written = [trajectories_png(data, out)]
@@ -267,6 +272,11 @@ def render_run(run: Path, out: Path, *, gif: Path | None = None, mcr_out: Path |
 
 
 def render_run_directory(run: Path) -> list[Path]:
-    """The PNGs every run directory gets at its end: trajectories.png and srp.png (mcr.png is
-    written with the results)."""
-    return render_run(run, run / "trajectories.png", srp_out=run / "srp.png")
+    """The PNGs every run directory gets at its end, from what it holds: trajectories.png (if it
+    recorded poses.npz) and srp.png (if it has a whole episode); mcr.png comes with the results."""
+    data, written = RunData(run), []
+    if (data.run / "poses.npz").exists():
+        written.append(trajectories_png(data, data.run / "trajectories.png"))
+    if len(data.rewards()[1]) >= data.iterations:
+        written.append(srp_png(data, data.run / "srp.png"))
+    return written

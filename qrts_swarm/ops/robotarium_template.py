@@ -14,6 +14,9 @@ qrts_swarm.core (sensors.py, state.py, learner.py, avoidance.py); qrts-swarm's t
 they agree and run this file against rps.
 
 Environment overrides for local runs: QRTS_SHOW_FIGURE=0 (no window), QRTS_ITERATIONS=K.
+(rps 0.0.0 from PyPI cannot draw its figure with current matplotlib, e.g. 3.11, whose
+RegularPolygon takes keyword arguments only: run it locally with QRTS_SHOW_FIGURE=0, or with an
+older matplotlib; the Robotarium runs its own rps.)
 At the end it prints one JSON line {"qrts_export": ...} with the share of robot-iterations inside
 the track and rps's error counts, then calls r.call_at_scripts_end().
 """
