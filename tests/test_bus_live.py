@@ -95,7 +95,10 @@ def test_every_kind_goes_through_and_is_counted(pair):
         assert got[0] == key and got[1]["kind"] == kind
         for name, value in fields.items():
             np.testing.assert_array_equal(got[1][name], value)
-    assert [m["kind"] for _, m in everything.drain()] == [kind for _, kind, _ in MESSAGES]
+    # the catch-all is a second subscriber: wait for each message there too, never just drain
+    seen = [everything.get(timeout=2.0) for _ in MESSAGES]
+    assert [m["kind"] for _, m in seen if m] == [kind for _, kind, _ in MESSAGES]
+    assert everything.drain() == []
     assert json.loads(json.dumps(world.stats())) == world.stats()  # JSON-friendly, for summary.json
     sent, received = agent.stats()["out"], world.stats()["in"]
     assert {kind for _, kind, _ in MESSAGES} == set(sent) == set(received)

@@ -104,7 +104,18 @@ def run(config_file, engine, out, quiet, deadline, **overrides) -> None:
             summary = run_bus(cfg, Path(out), progress=not quiet, deadline_s=deadline)
         except RuntimeError as exc:  # a node could not start (the message names the log file)
             fail(str(exc))
+    _render_run_pictures(Path(out))
     _print_summary(summary, out)
+
+
+def _render_run_pictures(out: Path) -> None:
+    """Every run directory gets its pictures (trajectories.png, srp.png); a failure loses no results."""
+    from qrts_swarm.ops.render import RenderError, render_run_directory
+
+    try:
+        render_run_directory(out)
+    except RenderError as exc:
+        click.echo(f"qrts-swarm: note: no pictures drawn: {exc}", err=True)
 
 
 def _node_options(f):
@@ -189,10 +200,15 @@ def coordinator(run_id, deadline, out, config_file, checkpoint_every, session_op
 @add_click_options
 def router(session_options) -> None:
     """A Zenoh router (listens on --listen, default tcp/127.0.0.1:7447) until SIGINT/SIGTERM."""
-    from qrts_swarm.bus import BusError, run_router
+    import threading
 
+    from qrts_swarm.bus import BusError, run_router
+    from qrts_swarm.nodes.common import watch_parent
+
+    stop = threading.Event()
+    watch_parent(stop)
     try:
-        run_router(session_options, on_ready=lambda _s: click.echo(
+        run_router(session_options, stop=stop, on_ready=lambda _s: click.echo(
             f"router listening on {', '.join(session_options.listen) or 'tcp/127.0.0.1:7447'}", err=True))
     except BusError as exc:
         fail(str(exc))
@@ -295,6 +311,69 @@ def bench(as_json, quick, only) -> None:
     report = run_benchmarks(quick=quick, only=list(only),
                             progress=None if as_json else lambda name: click.echo(f"running {name} ...", err=True))
     click.echo(json.dumps(report) if as_json else format_report(report))
+
+
+@cli.command("export-robotarium")
+@click.option("--q", "q_file", type=click.Path(dir_okay=False), required=True,
+              help="Table file: the tables.npz of a run (its swarm table, array q).")
+@click.option("--agents", type=click.IntRange(1, 50), required=True, help="Robots on the Robotarium (1-50).")
+@click.option("--out", type=click.Path(dir_okay=False), required=True, help="The Python script to write.")
+@click.option("--iterations", type=click.IntRange(1), default=5000, show_default=True,
+              help="Iterations the script runs (0.033 s each on the testbed).")
+@click.option("--track", type=str, default=None,
+              help="Track preset or JSON track file [default: the one the table was trained on].")
+@click.option("--seed", type=int, default=0, show_default=True, help="Initial poses and tie breaks.")
+def export_robotarium_command(q_file, agents, out, iterations, track, seed) -> None:
+    """Write ONE self-contained script the Robotarium accepts (rps + numpy), carrying the table."""
+    from qrts_swarm.engine.rundir import CheckpointError
+    from qrts_swarm.ops.export import export_robotarium
+
+    try:
+        path = export_robotarium(Path(q_file), agents=agents, out=Path(out), iterations=iterations, track=track,
+                                 seed=seed)
+    except (CheckpointError, TrackError, ConfigError) as exc:
+        fail(str(exc))
+    click.echo(f"wrote {path}: {agents} robot(s), {iterations} iterations; run it with "
+               f"`python {path}` (rps) or submit it to the Robotarium")
+
+
+@cli.command()
+@click.option("--run", "run_dir", type=click.Path(file_okay=False), required=True, help="Run directory.")
+@click.option("--out", type=click.Path(dir_okay=False), required=True,
+              help="PNG of the arena, track and every robot's trajectory; the MCR and SRP plots go beside "
+                   "it as NAME_mcr.png and NAME_srp.png.")
+@click.option("--gif", type=click.Path(dir_okay=False), default=None, help="Also an animated GIF of the last episode.")
+@click.option("--results", "results_file", type=click.Path(dir_okay=False), default=None,
+              help="results.json of an `experiment`: also draw its figures beside --out.")
+def render(run_dir, out, gif, results_file) -> None:
+    """Pictures of a run: trajectories (PNG, GIF), MCR and SRP."""
+    from qrts_swarm.ops.render import RenderError, render_run
+
+    results = None
+    if results_file:
+        from qrts_swarm.ops.experiments import RESULTS_SCHEMA
+
+        try:
+            results = json.loads(Path(results_file).read_text())
+        except FileNotFoundError:
+            fail(f"--results {results_file}: no such file")
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            fail(f"--results {results_file}: not valid JSON ({exc})")
+        if not isinstance(results, dict) or results.get("schema") != RESULTS_SCHEMA:
+            fail(f"--results {results_file}: not a results.json of `qrts-swarm experiment` (schema {RESULTS_SCHEMA})")
+    out_path = Path(out)
+    if out_path.suffix.lower() != ".png":
+        fail(f"--out {out}: name a .png file")
+    if gif and Path(gif).suffix.lower() != ".gif":
+        fail(f"--gif {gif}: name a .gif file")
+    try:
+        written = render_run(Path(run_dir), out_path, gif=Path(gif) if gif else None,
+                             mcr_out=out_path.with_name(f"{out_path.stem}_mcr.png"),
+                             srp_out=out_path.with_name(f"{out_path.stem}_srp.png"), results=results)
+    except (RenderError, TrackError) as exc:
+        fail(str(exc))
+    for path in written:
+        click.echo(f"wrote {path}")
 
 
 def main() -> None:

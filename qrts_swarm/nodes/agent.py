@@ -31,6 +31,7 @@ from qrts_swarm.nodes.common import (DEFAULT_DEADLINE_S, POLL_S, MemberTables, N
 log = logging.getLogger("qrts_swarm.nodes.agent")
 COORDINATOR_ID = "coordinator"
 CHECKPOINT_EVERY = 1000
+START_WAIT_S = 10.0  # for the world's / coordinator's token before the warm-start queries (then go on anyway)
 NO_ROWS = np.zeros(0, dtype=np.int64)
 
 
@@ -45,6 +46,10 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
     node = NodeRuntime(bus, out)
     ticks_done = 0
     try:
+        membership = Membership(bus)
+        # Tokens are declared after queryables: once the world's (and coordinator's) token is seen,
+        # the config and qsw/table queries reach them (a get sent before that finds nobody).
+        membership.wait_for("world", 1, timeout=START_WAIT_S)
         if cfg is None:
             cfg = fetch_config(bus)
             if cfg is None:
@@ -59,7 +64,8 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
             bus.subscribe(keys.qsw(run_id), "qsw_rows", box)
         elif mode == "p2p":
             bus.subscribe(keys.q_rows_all(run_id), "q_rows", box)
-        membership = Membership(bus)
+        if mode == "coordinator":
+            membership.wait_for("coordinator", 1, timeout=START_WAIT_S)
 
         q_init, source, table_tick, q_swarm, peers = _warm_start(bus, cfg, agent_id, out)
         learners = Learners(cfg, [agent_index(agent_id)], cfg.seed, q_init=q_init)
@@ -208,7 +214,10 @@ class _Loop:
     def apply_stashed(self, upto: int, apply) -> None:
         keep = []
         for message in self.stash:
-            (apply(message) if message["tick"] <= upto else keep.append(message))
+            if message["tick"] <= upto:
+                apply(message)
+            else:
+                keep.append(message)
         self.stash = keep
 
     def barrier(self, tick: int, senders: set[str], role: str, apply, sender_of) -> None:

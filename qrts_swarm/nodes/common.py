@@ -41,7 +41,7 @@ CONFIG_REQUEST = "config"  # request id of the world's `reply` on keys.config(ru
 
 def setup_logging() -> None:
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s: %(message)s")
-    sys.setswitchinterval(0.0005)  # Zenoh's callback threads hand messages over sooner (measured: see report)
+    sys.setswitchinterval(0.0005)  # hand Zenoh-thread messages to the loop sooner (4 agents: 181 vs 174 ticks/s, noise-level)
 
 
 def run_q_bound(cfg: Config) -> float:
@@ -68,6 +68,24 @@ def fetch_config(bus: Bus, timeout: float = 3.0) -> Config | None:
     return None
 
 
+PARENT_ENV = "QRTS_SWARM_PARENT_PID"  # set by the launcher: its children stop when it is gone
+
+
+def watch_parent(stop: threading.Event) -> None:
+    """If started by the launcher, set `stop` once the launcher's process is gone (no orphans after a kill -9)."""
+    parent = os.environ.get(PARENT_ENV)
+    if not parent or not parent.isdigit():
+        return
+
+    def watch() -> None:
+        while not stop.wait(0.5):
+            if os.getppid() != int(parent):
+                log.warning("launcher %s is gone; stopping", parent)
+                stop.set()
+
+    threading.Thread(target=watch, name="qrts-parent-watch", daemon=True).start()
+
+
 class NodeRuntime:
     """The loop's stop flag (set by SIGINT/SIGTERM), periodic metrics and the stats file at exit."""
 
@@ -76,6 +94,7 @@ class NodeRuntime:
         self.stop = threading.Event()
         for signum in (signal.SIGINT, signal.SIGTERM):
             signal.signal(signum, lambda *_: self.stop.set())
+        watch_parent(self.stop)
         self.started = time.monotonic()
         self._last_metrics = 0.0
         self._last_tick, self._ticks_at_last = 0, 0

@@ -65,8 +65,10 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             else:
                 message, pending_tick = pending_tick, None
             if message["kind"] == "q_rows":
-                (stash.append(message) if message["tick"] > current else
-                 swarm.set_rows(message["agent"], message["states"], message["values"]))
+                if message["tick"] > current:
+                    stash.append(message)
+                else:  # late rows still count: folded into the next tick's refresh
+                    swarm.set_rows(message["agent"], message["states"], message["values"])
                 continue
             if message["tick"] <= current:
                 continue

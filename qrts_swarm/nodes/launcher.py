@@ -33,7 +33,7 @@ from qrts_swarm.engine import rundir
 from qrts_swarm.engine.run import _progress, new_run_id, summarize, write_results
 from qrts_swarm.engine.train import TrainResult
 from qrts_swarm.nodes.agent import checkpoint_path
-from qrts_swarm.nodes.common import DEFAULT_DEADLINE_S, agent_index, run_q_bound
+from qrts_swarm.nodes.common import DEFAULT_DEADLINE_S, PARENT_ENV, agent_index, run_q_bound
 from qrts_swarm.nodes.world import load_record
 
 log = logging.getLogger("qrts_swarm.nodes.launcher")
@@ -53,13 +53,20 @@ class Children:
     def start(self, name: str, args: list[str]) -> subprocess.Popen:
         log_file = open(self.logs / f"{name}.log", "wb")
         proc = subprocess.Popen([sys.executable, "-m", "qrts_swarm", *args], stdin=subprocess.DEVNULL,
-                                stdout=log_file, stderr=subprocess.STDOUT,
+                                stdout=log_file, stderr=subprocess.STDOUT, env={**os.environ, PARENT_ENV: str(os.getpid())},
                                 process_group=0 if self.pgid is None else self.pgid)
         log_file.close()
         if self.pgid is None:
             self.pgid = proc.pid
         self.procs[name] = proc
         return proc
+
+    def check_started(self) -> None:
+        """Before the first tick every child must be alive; else one line naming its log."""
+        for name, proc in self.procs.items():
+            if proc.poll() is not None:
+                raise RuntimeError(f"{name} exited with code {proc.returncode} before the run began; "
+                                   f"see {self.logs / (name + '.log')}")
 
     def running(self, name: str) -> bool:
         return name in self.procs and self.procs[name].poll() is None
@@ -115,7 +122,7 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
     try:
         children.start("router", ["router", "--listen", endpoint])
         _wait_for_port(port, children)
-        common = ["--run", run_id, "--mode", "client", "--connect", endpoint, "--out", str(out), "--config", str(out / "run.json")]
+        common = ["--run", run_id, "--mode", "peer", "--listen", "tcp/127.0.0.1:0", "--connect", endpoint, "--out", str(out), "--config", str(out / "run.json")]
         timing = ["--deadline", str(deadline_s)]
         if cfg.aggregation == "coordinator":
             children.start("coordinator", ["coordinator", *common, *timing, "--checkpoint-every", str(checkpoint_every)])
@@ -125,9 +132,13 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
         bus = Bus.open(SessionOptions(mode="client", connect=[endpoint]), run_id, "launcher", "launcher", q_bound=run_q_bound(cfg))
         world_metrics = Inbox()
         bus.subscribe(keys.metrics(run_id, "world", "world"), "metrics", world_metrics)
+        started = False
         with _progress(progress, cfg.episodes * cfg.iterations) as report:
             while children.running("world") and not interrupted["flag"]:
                 item = world_metrics.get(0.2)
+                started = started or item is not None
+                if not started:
+                    children.check_started()
                 if item is not None and report is not None and item[1].get("mcr") is not None:
                     report(item[1]["tick"], item[1]["mcr"])
         if interrupted["flag"]:

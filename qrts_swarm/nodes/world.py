@@ -15,6 +15,7 @@ from __future__ import annotations
 import io
 import json
 import logging
+import threading
 import time
 from pathlib import Path
 
@@ -45,7 +46,8 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
     bus.subscribe(keys.act_all(run_id), "act", acts)
     bus.serve(keys.config(run_id), "reply", lambda: {"request_id": CONFIG_REQUEST, "ok": True,
                                                      "result": config_as_data(cfg)})
-    membership = Membership(bus)
+    roster_changed = threading.Event()  # set by Zenoh's thread on any token change: the loop re-reads the roster
+    membership = Membership(bus, on_change=lambda *_: roster_changed.set())
     bus.declare_token()
     tick_key = keys.tick(run_id)
     bus.publisher(tick_key)
@@ -70,8 +72,11 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             for _ in range(cfg.iterations):
                 if node.stop.is_set():
                     break
-                lockstep, grew = _update_members(membership, lockstep, robots, seen_at, world, join_rng,
-                                                    record, tick)
+                grew = False
+                if roster_changed.is_set() or seen_at:
+                    roster_changed.clear()
+                    lockstep, grew = _update_members(membership, lockstep, robots, seen_at, world, join_rng,
+                                                     record, tick)
                 if grew:
                     last_actions = np.concatenate((last_actions, np.full(world.n - len(last_actions), STRAIGHT)))
                     obs = world.observe()
