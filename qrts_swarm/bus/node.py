@@ -14,7 +14,9 @@ sender cannot stop a node. A handler's own exception is counted as `handler_erro
 
 Fault hook: `set_fault("out"|"in", drop_rate=, delay_s=, peer=)` drops (seeded rng) or delays
 (a timer thread, order kept) messages. "out" applies to everything this node puts; "in" looks up the
-sender by the key's node id (e.g. `q/a3` -> "a3"), then the channel name ("tick", "qsw", ...), then "*".
+sender by the key's node id (e.g. `q/a3` -> "a3"), then the channel name ("tick", "qsw", ...), then "*",
+and also filters `get` replies (a partition cuts table queries too). Control and observation traffic
+(ctl, fault, reply, metrics, liveliness, config) is never faulted, so a heal always gets through.
 """
 
 from __future__ import annotations
@@ -33,13 +35,16 @@ from typing import Any, Callable
 import zenoh
 
 from qrts_swarm.bus import keys
-from qrts_swarm.bus.codec import Rejected, decode, encode
+from qrts_swarm.bus.codec import TICK_AHEAD, TICK_BEHIND, TICK_GUARDED_KINDS, Rejected, decode, encode
 from qrts_swarm.bus.session import SessionOptions, open_session
 
 log = logging.getLogger("qrts_swarm.bus")
 LOG_EVERY_S = 5.0
 # Kinds that carry the lockstep barrier must not be dropped by Zenoh under load: block instead.
 _BEST_EFFORT_KINDS = frozenset({"metrics"})
+# The control and observation plane is never faulted, so a directive can always heal what it broke.
+_UNFAULTED_KINDS = frozenset({"metrics", "ctl", "fault", "reply"})
+_UNFAULTED_CHANNELS = frozenset({"metrics", "ctl", "ctl_reply", "fault", "fault_reply", "alive", "config"})
 
 Handler = Callable[[str, dict[str, Any]], None]
 
@@ -56,6 +61,45 @@ class LinkFault:
             raise ValueError(f"drop_rate {self.drop_rate!r}: use a probability in [0, 1]")
         if not 0.0 <= self.delay_s <= 60.0:
             raise ValueError(f"delay_s {self.delay_s!r}: use seconds in [0, 60]")
+
+
+class TickGuard:
+    """The receiver's current tick and the window a tick-stamped message must fall in.
+
+    `current` is None until known (a late joiner accepts its first tick from anywhere); an accepted
+    `tick` message moves it forward, and a node that sends ticks (the world) sets it itself. After
+    RESYNC_S without an accepted tick (a partition, a restarted world) the next tick is taken whatever
+    its number, so a node cut off for longer than the window can rejoin."""
+
+    RESYNC_S = 3.0
+
+    def __init__(self, behind: int = TICK_BEHIND, ahead: int = TICK_AHEAD):
+        self.behind, self.ahead = behind, ahead
+        self.current: int | None = None
+        self._last_tick_at = 0.0
+        self._lock = threading.Lock()
+
+    def check(self, message: dict[str, Any]) -> None:
+        """Raise `Rejected("stale_tick" | "future_tick")` if message["tick"] is outside the window;
+        an accepted `tick` message becomes the current tick."""
+        with self._lock:
+            current, tick = self.current, message["tick"]
+            is_tick = message["kind"] == "tick"
+            if current is not None and not (is_tick and time.monotonic() - self._last_tick_at > self.RESYNC_S):
+                if tick < current - self.behind:
+                    raise Rejected("stale_tick", f"{message['kind']} tick {tick} < current {current} - {self.behind}")
+                if tick > current + self.ahead:
+                    raise Rejected("future_tick", f"{message['kind']} tick {tick} > current {current} + {self.ahead}")
+            if is_tick:
+                if current is None or tick > current or time.monotonic() - self._last_tick_at > self.RESYNC_S:
+                    self.current = tick
+                self._last_tick_at = time.monotonic()
+
+    def advance(self, tick: int) -> None:
+        """The sender of ticks (the world) sets the current tick."""
+        with self._lock:
+            if self.current is None or tick > self.current:
+                self.current = tick
 
 
 class Inbox:
@@ -140,6 +184,7 @@ class Bus:
         self.node_id = keys.check_id(node_id)
         self.session = session
         self.q_bound = q_bound
+        self.tick_guard = TickGuard()  # tick/act/q_rows/qsw_rows outside its window are rejected
         self._lock = threading.Lock()
         self._counts: dict[str, dict[str, list[int]]] = {"in": defaultdict(lambda: [0, 0]),
                                                           "out": defaultdict(lambda: [0, 0])}
@@ -185,7 +230,7 @@ class Bus:
     def put(self, key: str, kind: str, **fields: Any) -> bool:
         """Encode (validating) and publish; False if the fault hook dropped it."""
         payload = encode(kind, **fields)
-        fault = self._fault_for("out", self.node_id)
+        fault = None if kind in _UNFAULTED_KINDS else self._fault_for("out", self.node_id)
         if fault is not None and fault.drop_rate and self._draw() < fault.drop_rate:
             self._bump_fault(self._dropped, "out")
             return False
@@ -229,7 +274,8 @@ class Bus:
             return
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
-        fault = self._fault_for("in", *self._senders(key))
+        senders = self._senders(key)
+        fault = None if senders[-1:] and senders[-1] in _UNFAULTED_CHANNELS else self._fault_for("in", *senders)
         if fault is not None and fault.drop_rate and self._draw() < fault.drop_rate:
             self._bump_fault(self._dropped, "in")
             return
@@ -254,15 +300,22 @@ class Bus:
     def _decode(self, kind: str | None, key: str, payload: bytes) -> dict[str, Any] | None:
         try:
             message = decode(kind, payload, key_id=_key_id(key), q_bound=self.q_bound)
+            if message["kind"] in TICK_GUARDED_KINDS:
+                self.tick_guard.check(message)
         except Rejected as exc:
-            with self._lock:
-                self._rejected[exc.reason] += 1
-            if self._should_log(exc.reason):
-                log.warning("%s/%s rejected a %s payload on %s: %s (%d so far)", self.role, self.node_id,
-                            kind, key, exc, self._rejected[exc.reason])
+            self.reject(exc.reason, f"a {kind} payload on {key}: {exc}")
             return None
         self._count("in", message["kind"], len(payload))
         return message
+
+    def reject(self, reason: str, detail: str) -> None:
+        """Count (and log, rate-limited) a refused message; nodes call it for checks only they can make
+        (e.g. "unknown_sender": rows from an id that is neither a member nor alive)."""
+        with self._lock:
+            self._rejected[reason] += 1
+            count = self._rejected[reason]
+        if self._should_log(reason):
+            log.warning("%s/%s rejected %s (%d %s so far)", self.role, self.node_id, detail, count, reason)
 
     # -- queries -------------------------------------------------------------------------------
 
@@ -294,6 +347,10 @@ class Bus:
                     self._rejected["reply_error"] += 1
                 continue
             key = str(sample.key_expr)
+            fault = self._fault_for("in", *self._senders(key))  # a partition cuts queries too
+            if fault is not None and fault.drop_rate and self._draw() < fault.drop_rate:
+                self._bump_fault(self._dropped, "in")
+                continue
             message = self._decode(kind, key, sample.payload.to_bytes())
             if message is not None:
                 results.append((key, message))
@@ -312,6 +369,12 @@ class Bus:
                 self._faults[direction].pop(peer, None)
             else:
                 self._faults[direction][peer] = fault
+
+    def faults(self) -> dict[str, dict[str, dict[str, float]]]:
+        """The active fault entries: {"in"|"out": {peer: {"drop_rate", "delay_s"}}}."""
+        with self._lock:
+            return {d: {p: {"drop_rate": f.drop_rate, "delay_s": f.delay_s} for p, f in t.items()}
+                    for d, t in self._faults.items()}
 
     def clear_faults(self) -> None:
         with self._lock:

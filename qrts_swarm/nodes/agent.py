@@ -7,6 +7,10 @@ One tick t, as engine.train does it for every agent at once:
   -> coordinator: wait for `qsw_rows` t and apply it | p2p: wait for every live listed peer's
   `q_rows` t and recompute the changed rows of the own view (eq. 3) | independent: no wait
   -> decide -> `act` t (with the recorded reward).
+Missed row messages (a barrier deadline, a fault, a hang): at most once per RESYNC_EVERY_S the agent
+re-fetches by query what it missed (Q_sw, or the peers' tables), never otherwise, so a fault-free
+lockstep run is unchanged. Metrics carry a digest of the view (view_crc at view_tick, every
+DIGEST_EVERY ticks, the same ticks in every agent) for monitors to compare.
 Start: Q_i from <out>/agents/<id>.npz if it belongs to this run, else the swarm table (coordinator:
 `qsw/table`; p2p: eq. 3 over the peers' `q/<peer>/table`), else zeros. Checkpoints every
 --checkpoint-every ticks and at exit.
@@ -26,13 +30,15 @@ from qrts_swarm.core.learner import Learners
 from qrts_swarm.core.qrts import swarm_aggregate
 from qrts_swarm.engine import rundir
 from qrts_swarm.nodes.common import (DEFAULT_DEADLINE_S, POLL_S, MemberTables, NodeRuntime, agent_index,
-                                     fetch_config, run_q_bound)
+                                     WorldStarts, fetch_config, run_q_bound, table_digest)
 
 log = logging.getLogger("qrts_swarm.nodes.agent")
 COORDINATOR_ID = "coordinator"
 CHECKPOINT_EVERY = 1000
 START_WAIT_S = 10.0  # for the world's / coordinator's token before the warm-start queries (then go on anyway)
 NO_ROWS = np.zeros(0, dtype=np.int64)
+DIGEST_EVERY = 50  # ticks: agents' view digests are taken at the same ticks, so a monitor can compare them
+RESYNC_EVERY_S = 1.0  # p2p anti-entropy: how often peers whose rows were missed are re-queried
 
 
 def checkpoint_path(out: Path, agent_id: str) -> Path:
@@ -46,7 +52,8 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
     node = NodeRuntime(bus, out)
     ticks_done = 0
     try:
-        membership = Membership(bus)
+        world_starts = WorldStarts(bus)
+        membership = Membership(bus, on_change=world_starts)
         # Tokens are declared after queryables: once the world's (and coordinator's) token is seen,
         # the config and qsw/table queries reach them (a get sent before that finds nobody).
         membership.wait_for("world", 1, timeout=START_WAIT_S)
@@ -89,17 +96,33 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
         def save(tick: int, why: str) -> None:
             if out is not None:
                 rundir.save_tables(checkpoint_path(out, agent_id), q_own,
-                                   {"run_id": run_id, "id": agent_id, "tick": tick, "source": why})
+                                   {"run_id": run_id, "id": agent_id, "tick": tick, "source": why}, keep_previous=True)
 
         save(table_tick, source)
         log.info("%s: started from %s (tick %d), aggregation %s", agent_id, source, table_tick, mode)
         act_key, rows_key = keys.act(run_id, agent_id), keys.q_rows(run_id, agent_id)
         bus.publisher(act_key), bus.publisher(rows_key)
-        loop = _Loop(box, membership, node, agent_id, deadline_s)
+        loop = _Loop(box, membership, node, agent_id, deadline_s, world_starts)
         episode = None
+        digest = {"view_tick": table_tick, "view_crc": table_digest(view)}
+        last_resync = time.monotonic()
+
+        def figures() -> dict:
+            return dict(reward=float(learners.rewards[0]), late=loop.late, missed=loop.missed,
+                        rows_filled=int(np.count_nonzero(np.any(view.reshape(-1, 3) != 0, axis=1))), resyncs=loop.resyncs, **digest)
+
         while not node.stop.is_set():
+            if mode != "independent" and loop.unheard and time.monotonic() - last_resync >= RESYNC_EVERY_S:
+                last_resync = time.monotonic()
+                _resync(bus, swarm, view, loop, agent_id)
             message = loop.next_tick()
             if message is None:
+                if loop.idle:  # no tick for a while (run over, world gone): keep the view and metrics fresh
+                    crc = table_digest(view)
+                    if (digest["view_tick"], digest["view_crc"]) != (state["tick"], crc):  # e.g. rows re-synced
+                        digest.update(view_tick=state["tick"], view_crc=crc)
+                        node.publish_metrics(state["tick"], **figures())
+                    node.tick_done(state["tick"], **figures())
                 continue
             t = message["tick"]
             try:
@@ -116,6 +139,9 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
                 if m["kind"] == "qsw_rows":
                     view[m["states"]] = m["values"]
                 elif m["agent"] != agent_id and (in_range is None or _in_range(in_range, members, m["agent"])):
+                    if not (m["agent"] in members or m["agent"] in swarm.index or m["agent"] in membership.ids("agent")):
+                        bus.reject("unknown_sender", f"q_rows from {m['agent']!r}, neither a member nor alive")
+                        return  # a forged peer id would add a member to eq. 3
                     swarm.set_rows(m["agent"], m["states"], m["values"])
 
             loop.apply_stashed(t - 1, apply)
@@ -138,7 +164,12 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
             state["tick"] = t + 1
             if checkpoint_every and ticks_done % checkpoint_every == 0:
                 save(t + 1, "periodic")
-            node.tick_done(t + 1, reward=float(learners.rewards[0]), late=loop.late, missed=loop.missed)
+            epsilon = cfg.learning.epsilon if message["training"] else cfg.learning.eval_epsilon
+            if t % DIGEST_EVERY == 0:  # every agent publishes at the same ticks: views comparable by a monitor
+                digest.update(view_tick=t, view_crc=table_digest(view))
+                node.publish_metrics(t + 1, epsilon=epsilon, **figures())
+            else:
+                node.tick_done(t + 1, epsilon=epsilon, **figures())
         save(state["tick"], "exit")
     finally:
         node.finish({"ticks": ticks_done})
@@ -161,9 +192,10 @@ def _warm_start(bus: Bus, cfg: Config, agent_id: str, out: Path | None):
         if replies:
             q_swarm, swarm_tick = np.array(replies[0][1]["q"]), replies[0][1]["tick"]
     peers = _peer_tables(bus, agent_id, cfg)
-    if out is not None and checkpoint_path(out, agent_id).exists():
-        try:
-            q, meta, _ = rundir.load_tables(checkpoint_path(out, agent_id))
+    if out is not None and (checkpoint_path(out, agent_id).exists()
+                            or rundir.previous_path(checkpoint_path(out, agent_id)).exists()):
+        try:  # the current checkpoint, else (logged) the previous one
+            q, meta, _, _ = rundir.load_checkpoint(checkpoint_path(out, agent_id))
             if meta.get("run_id") == run_id:
                 return q, "checkpoint", int(meta.get("tick", 0)), q_swarm, peers
             log.info("%s: %s is from run %s, not this one; not resuming", agent_id,
@@ -177,6 +209,24 @@ def _warm_start(bus: Bus, cfg: Config, agent_id: str, out: Path | None):
     return None, "zeros", 0, None, peers
 
 
+def _resync(bus: Bus, swarm: MemberTables | None, view: np.ndarray, loop: "_Loop", agent_id: str) -> None:
+    """Anti-entropy after a missed row message: coordinator mode, the whole Q_sw again (`qsw/table`);
+    p2p, the whole tables of the peers whose rows were missed (the rows that follow keep them current)."""
+    loop.resyncs += 1
+    if swarm is None:
+        replies = bus.get(keys.qsw_table(bus.run_id), "table", timeout=0.5)
+        if replies:
+            view[:] = replies[0][1]["q"]
+            loop.unheard.clear()
+        return
+    for _, m in bus.get(keys.q_table_all(bus.run_id), "table", timeout=0.5):
+        if m["owner"] in loop.unheard and m["owner"] != agent_id:
+            swarm.set_table(m["owner"], m["q"])
+            loop.unheard.discard(m["owner"])
+    loop.unheard &= set(loop.membership.ids("agent"))  # a departed peer has nothing more to send
+    swarm.refresh()
+
+
 def _peer_tables(bus: Bus, agent_id: str, cfg: Config) -> dict[str, np.ndarray]:
     if cfg.aggregation != "p2p":
         return {}
@@ -187,19 +237,27 @@ def _peer_tables(bus: Bus, agent_id: str, cfg: Config) -> dict[str, np.ndarray]:
 class _Loop:
     """The agent's inbox: ticks in order, row messages of a tick not yet reached kept aside."""
 
-    def __init__(self, box: Inbox, membership: Membership, node: NodeRuntime, agent_id: str, deadline_s: float):
+    def __init__(self, box: Inbox, membership: Membership, node: NodeRuntime, agent_id: str, deadline_s: float,
+                 world_starts: WorldStarts):
         self.box, self.membership, self.node = box, membership, node
         self.agent_id, self.deadline_s = agent_id, deadline_s
         self.current = -1
         self.stash: list[dict] = []  # row messages of future ticks
         self.next: dict | None = None  # a tick that arrived while waiting at a barrier
-        self.late = self.missed = 0
+        self.late = self.missed = self.resyncs = 0
+        self.unheard: set[str] = set()  # peers with a row message missed (p2p: re-synced by query)
+        self.idle = False  # the last wait saw no message
+        self._world_starts, self._starts_seen = world_starts, world_starts.count
 
     def next_tick(self) -> dict | None:
+        if self._world_starts.count != self._starts_seen:  # a restarted world counts from its snapshot again
+            self._starts_seen = self._world_starts.count
+            self.current, self.stash = -1, []
         if self.next is not None:
             message, self.next = self.next, None
         else:
             item = self.box.get(0.25)
+            self.idle = item is None
             if item is None:
                 return None
             message = item[1]
@@ -238,6 +296,7 @@ class _Loop:
                 senders &= set(self.membership.ids(role))
                 if time.monotonic() > deadline:
                     self.missed += 1
+                    self.unheard |= senders
                     return
                 continue
             message = item[1]
@@ -245,6 +304,7 @@ class _Loop:
                 if message["tick"] > tick:  # the world moved on without us
                     self.next = message
                     self.missed += 1
+                    self.unheard |= senders
                     return
                 continue
             if message["tick"] > tick:

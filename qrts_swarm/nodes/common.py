@@ -100,6 +100,8 @@ class NodeRuntime:
         self._last_tick, self._ticks_at_last = 0, 0
         self._metrics_key = keys.metrics(bus.run_id, bus.role, bus.node_id)
         self._host, self._pid = socket.gethostname(), os.getpid()
+        self.faults_applied = 0
+        bus.subscribe(keys.fault(bus.run_id), "fault", self._on_fault)  # before the token: directives reach us
 
     def tick_done(self, tick: int, **figures: float) -> None:
         """Publish `metrics` if a second has passed since the last ones."""
@@ -116,12 +118,28 @@ class NodeRuntime:
         totals = {f"{name}_{d}": sum(v[field] for v in stats[d].values())
                   for d in ("in", "out") for name, field in (("msgs", "messages"), ("bytes", "bytes"))}
         fields = {k: v for k, v in figures.items() if v is not None and np.isfinite(v)}
+        faults = self.bus.faults()
         try:
             self.bus.put(self._metrics_key, "metrics", time=time.time(), role=self.bus.role, id=self.bus.node_id,
                          pid=self._pid, host=self._host, tick=int(tick), ticks_per_s=round(rate, 1),
-                         rejected=sum(stats["rejected"].values()), **totals, **fields)
+                         rejected=sum(stats["rejected"].values()), dropped_in=stats["dropped"]["in"],
+                         dropped_out=stats["dropped"]["out"], faults_active=len(faults["in"]) + len(faults["out"]),
+                         **totals, **fields)
         except Exception:  # metrics are best effort; the loop must go on
             log.exception("%s/%s: cannot publish metrics", self.bus.role, self.bus.node_id)
+
+    def _on_fault(self, _key: str, message: dict[str, Any]) -> None:
+        """Apply a fault directive to this node's bus (Zenoh's thread) and reply; a bad one is answered, not raised."""
+        try:
+            applied = apply_fault(self.bus, message["op"], message["args"])
+            self.faults_applied += 1
+            reply = {"ok": True, "result": {"node": self.bus.node_id, "role": self.bus.role, "applied": applied,
+                                            "faults": self.bus.faults()}}
+        except (KeyError, TypeError, ValueError) as exc:
+            log.warning("%s/%s: bad fault directive %s: %s", self.bus.role, self.bus.node_id, message["op"], exc)
+            reply = {"ok": False, "error": f"{self.bus.node_id}: {exc}"[:1000]}
+        self.bus.put(keys.fault_reply(self.bus.run_id, message["request_id"]), "reply",
+                     request_id=message["request_id"], **reply)
 
     def finish(self, extra: dict[str, Any] | None = None) -> None:
         """Write <out>/nodes/<role>-<id>.json (bus stats + `extra`) and close the session."""
@@ -131,6 +149,63 @@ class NodeRuntime:
                 rundir.write_json(self.out / "nodes" / f"{self.bus.role}-{self.bus.node_id}.json", record)
         finally:
             self.bus.close()
+
+
+FAULT_OPS = ("link", "partition", "heal")
+
+
+def apply_fault(bus: Bus, op: str, args: dict[str, Any]) -> int:
+    """One fault directive on this node's bus; returns the fault entries it set (0: not for this node).
+
+    link {src, dst, rate, delay_s, channel?}: messages from src to dst ("*" = any node) are dropped with
+    probability rate and delayed delay_s; applied by the receiver dst (an "in" fault on src, or on
+    `channel` when src is "*"), or by src itself on everything it sends when dst is "*".
+    partition {groups: [[ids]...]}: a member of one group drops every message from the members of
+    the others; nodes in no group (world, coordinator unless listed) stay linked to all.
+    heal {}: clear every fault of this node.
+    """
+    me = bus.node_id
+    if op == "heal":
+        bus.clear_faults()
+        return 1
+    if op == "link":
+        src, dst = str(args.get("src", "*")), str(args.get("dst", "*"))
+        rate, delay = float(args.get("rate", 0.0)), float(args.get("delay_s", 0.0))
+        if src == me and dst == "*":
+            bus.set_fault("out", rate, delay)
+            return 1
+        if dst in (me, "*") and src != me:
+            bus.set_fault("in", rate, delay, peer=src if src != "*" else str(args.get("channel") or "*"))
+            return 1
+        return 0
+    if op == "partition":
+        groups = [[str(member) for member in group] for group in args["groups"]]
+        mine = [group for group in groups if me in group]
+        if not mine:
+            return 0
+        others = {member for group in groups if group is not mine[0] for member in group} - set(mine[0])
+        for member in sorted(others):
+            bus.set_fault("in", 1.0, peer=member)
+        return len(others)
+    raise ValueError(f"unknown fault op {op!r}: use one of {', '.join(FAULT_OPS)}")
+
+
+class WorldStarts:
+    """A Membership callback counting world (re)starts: a restarted world replays ticks from its snapshot,
+    so a node resets its tick order (and its bus's tick window) when `count` moves."""
+
+    def __init__(self, bus: Bus):
+        self.bus, self.count = bus, 0
+
+    def __call__(self, event: str, member) -> None:
+        if event == "joined" and member.role == "world":
+            self.bus.tick_guard.current = None  # the window restarts from the world's first tick
+            self.count += 1
+
+
+def table_digest(table: np.ndarray) -> int:
+    """A short digest of a table (crc32 of its float64 bytes): equal digests, equal tables (monitor agreement)."""
+    return zlib.crc32(np.ascontiguousarray(table, dtype=np.float64).tobytes())
 
 
 class MemberTables:
@@ -166,6 +241,11 @@ class MemberTables:
         if states.size:
             self.tables[self.add(member), states] = values
             self._dirty[states] = True
+
+    def set_table(self, member: str, table: np.ndarray) -> None:
+        """Replace a member's whole table (a re-sync or a rebuild); every row is recomputed at the next refresh."""
+        self.tables[self.add(member)] = table
+        self._dirty[:] = True
 
     def refresh(self) -> np.ndarray:
         """Recompute the rows set since the last refresh; return them (sorted)."""

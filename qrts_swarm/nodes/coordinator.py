@@ -17,7 +17,8 @@ from pathlib import Path
 from qrts_swarm.bus import Bus, Inbox, Membership, SessionOptions, keys
 from qrts_swarm.core.config import Config
 from qrts_swarm.engine import rundir
-from qrts_swarm.nodes.common import DEFAULT_DEADLINE_S, POLL_S, MemberTables, NodeRuntime, run_q_bound
+from qrts_swarm.nodes.common import (DEFAULT_DEADLINE_S, POLL_S, MemberTables, NodeRuntime, WorldStarts,
+                                     run_q_bound, table_digest)
 
 log = logging.getLogger("qrts_swarm.nodes.coordinator")
 COORDINATOR_ID = "coordinator"
@@ -41,8 +42,21 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
                 return {"tick": state["tick"], "owner": COORDINATOR_ID, "q": swarm.view.copy()}
 
         bus.serve(keys.qsw_table(run_id), "table", whole_table)
-        membership = Membership(bus)
+        world_starts = WorldStarts(bus)  # a restarted world replays ticks from its snapshot: count them again
+        membership = Membership(bus, on_change=world_starts)
+        starts_seen = world_starts.count
+        rebuilt = _rebuild(bus, swarm, out, membership)
+        if rebuilt:
+            log.info("coordinator: rebuilt Q_sw from %s", rebuilt)
         bus.declare_token()
+
+        def from_member(rows: dict) -> bool:
+            """Rows count only from an agent a tick listed or whose token is alive (a forged id would add a member)."""
+            agent = rows["agent"]
+            if agent in swarm.index or agent in membership.ids("agent"):
+                return True
+            bus.reject("unknown_sender", f"q_rows from {agent!r}, neither a member nor alive")
+            return False
         qsw_key = keys.qsw(run_id)
         bus.publisher(qsw_key)
 
@@ -51,12 +65,14 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
                 with swarm.lock:
                     rundir.save_tables(out / "coordinator.npz", swarm.view, {
                         "run_id": run_id, "tick": state["tick"], "members": list(swarm.ids), "source": why},
-                        q_local=swarm.members().copy())
+                        q_local=swarm.members().copy(), keep_previous=True)
 
         stash: list[dict] = []  # q_rows of ticks not reached yet
         pending_tick: dict | None = None
         current = -1
         while not node.stop.is_set():
+            if world_starts.count != starts_seen:
+                starts_seen, current, stash = world_starts.count, -1, []
             if pending_tick is None:
                 item = box.get(0.25)
                 if item is None:
@@ -65,6 +81,8 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             else:
                 message, pending_tick = pending_tick, None
             if message["kind"] == "q_rows":
+                if not from_member(message):
+                    continue
                 if message["tick"] > current:
                     stash.append(message)
                 else:  # late rows still count: folded into the next tick's refresh
@@ -100,6 +118,8 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
                         pending_tick = rows
                         break
                     continue
+                if not from_member(rows):
+                    continue
                 if rows["tick"] > t:
                     stash.append(rows)
                     continue
@@ -112,8 +132,29 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             ticks += 1
             if checkpoint_every and ticks % checkpoint_every == 0:
                 save("periodic")
-            node.tick_done(t + 1, members=len(message["agents"]), rows=int(changed.size))
+            node.tick_done(t + 1, members=len(message["agents"]), rows=int(changed.size), view_tick=t,
+                           view_crc=table_digest(swarm.view), rows_filled=int((swarm.view != 0).any(axis=1).sum()))
         save("exit")
     finally:
         node.finish({"ticks": ticks, "members": list(swarm.ids)})
     return ticks
+
+
+def _rebuild(bus: Bus, swarm: MemberTables, out: Path | None, membership: Membership) -> dict[str, list[str]]:
+    """Member tables from coordinator.npz (this run's) and then from every live member's table query."""
+    sources: dict[str, list[str]] = {}
+    if out is not None and ((out / "coordinator.npz").exists() or rundir.previous_path(out / "coordinator.npz").exists()):
+        try:  # the current checkpoint, else (logged) the previous one
+            _, meta, tables, _ = rundir.load_checkpoint(out / "coordinator.npz")
+            if meta.get("run_id") == bus.run_id and tables is not None:
+                for member, table in zip(meta.get("members", []), tables):
+                    swarm.set_table(member, table)
+                sources["checkpoint"] = list(meta.get("members", []))
+        except rundir.CheckpointError as exc:
+            log.warning("coordinator: %s; rebuilding from the members' tables only", exc)
+    if membership.ids("agent"):
+        queried = [(m["owner"], m["q"]) for _, m in bus.get(keys.q_table_all(bus.run_id), "table", timeout=2.0)]
+        for member, table in queried:
+            swarm.set_table(member, table)
+        sources["query"] = sorted(member for member, _ in queried)
+    return sources

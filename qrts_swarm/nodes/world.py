@@ -8,6 +8,10 @@ member at once; a silent one is skipped after --deadline, keeping its last comma
 fixed 30 Hz; an action that misses its tick applies on the next one (the tick counts as late).
 A new agent token joins the lockstep SETTLE_S later (its subscriptions have reached every node by
 then), on a robot added at a random free pose (or its old robot if it rejoins).
+Snapshots: every --snapshot-every ticks the world writes <out>/world/record-<from>.npz (the record
+rows since the last snapshot) and then, atomically, <out>/world/snapshot.pkl (tick, episode, poses,
+rng state, robots, members, counters). A world started on a run directory holding a snapshot of the
+same run resumes from it: poses and tick of the snapshot, record rows up to it.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from __future__ import annotations
 import io
 import json
 import logging
+import pickle
 import threading
 import time
 from pathlib import Path
@@ -35,10 +40,13 @@ WORLD_ID = "world"
 REALTIME_HZ = 30.0
 SETTLE_S = 0.3  # declarations travel in ms; this margin makes "token seen" imply "subscribers known"
 START_TIMEOUT_S = 60.0
+SNAPSHOT_EVERY = 500
+SNAPSHOT_SCHEMA = "qrts-swarm/world-snapshot/1"
 
 
 def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
-          deadline_s: float = DEFAULT_DEADLINE_S, start_timeout_s: float = START_TIMEOUT_S) -> int:
+          deadline_s: float = DEFAULT_DEADLINE_S, start_timeout_s: float = START_TIMEOUT_S,
+          snapshot_every: int = SNAPSHOT_EVERY) -> int:
     """Run the world until cfg.episodes x cfg.iterations ticks or a stop signal; returns the ticks run."""
     bus = Bus.open(opts, run_id, "world", WORLD_ID, q_bound=run_q_bound(cfg), token=False)
     node = NodeRuntime(bus, out)
@@ -54,24 +62,44 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
     record = _Record(cfg.episodes * cfg.iterations)
     tick = 0
     try:
-        if not _wait_to_start(cfg, membership, node, start_timeout_s):
+        snapshot = _load_snapshot(out, run_id, record) if out is not None else None
+        if not _wait_to_start(cfg, membership, node, start_timeout_s, resuming=snapshot is not None):
             return 0
-        initial = sorted(membership.ids("agent"), key=agent_index)
-        world = World(cfg, len(initial), world_rng(cfg.seed))
-        robots = {agent: i for i, agent in enumerate(initial)}  # agent id -> robot index
-        lockstep = list(initial)  # members of the next tick, in robot order
-        for agent in initial:
-            record.join(agent, robots[agent], 0)
         join_rng = np.random.default_rng([cfg.seed, 7])  # poses of late robots; leaves the world's stream alone
+        if snapshot is None:
+            initial = sorted(membership.ids("agent"), key=agent_index)
+            world = World(cfg, len(initial), world_rng(cfg.seed))
+            robots = {agent: i for i, agent in enumerate(initial)}  # agent id -> robot index
+            lockstep = list(initial)  # members of the next tick, in robot order
+            for agent in initial:
+                record.join(agent, robots[agent], 0)
+            last_actions = np.full(len(initial), STRAIGHT, dtype=np.int64)
+            first_episode, first_iteration = 0, 0
+        else:
+            world = World(cfg, len(snapshot["robots"]), world_rng(cfg.seed))
+            world.rng.bit_generator.state = snapshot["rng"]
+            join_rng.bit_generator.state = snapshot["join_rng"]
+            world.violations, world.avoiding_ticks = snapshot["violations"], snapshot["avoiding_ticks"]
+            robots, lockstep, last_actions = snapshot["robots"], snapshot["lockstep"], snapshot["last_actions"]
+            tick, first_episode, first_iteration = snapshot["tick"], snapshot["episode"], snapshot["iteration"]
+            roster_changed.set()  # members that left while the world was down are dropped at the first tick
+            log.info("world: resumed from its snapshot at tick %d (episode %d)", tick, first_episode)
+        snapshot_from = tick
         seen_at: dict[str, float] = {}
-        last_actions = np.full(len(initial), STRAIGHT, dtype=np.int64)
         period = 1.0 / REALTIME_HZ
-        clock_start = time.monotonic()
-        for episode in range(cfg.episodes):
-            obs = world.reset()
-            for _ in range(cfg.iterations):
+        clock_start = time.monotonic() - tick * period
+        for episode in range(first_episode, cfg.episodes):
+            if snapshot is not None and episode == first_episode:
+                obs = world.reset(poses=snapshot["poses"])
+            else:
+                obs = world.reset()
+            for iteration in range(first_iteration if episode == first_episode else 0, cfg.iterations):
                 if node.stop.is_set():
                     break
+                if out is not None and snapshot_every and tick % snapshot_every == 0 and tick > snapshot_from:
+                    _save_snapshot(out, run_id, record, snapshot_from, tick, episode, iteration, world, join_rng,
+                                   robots, lockstep, last_actions)
+                    snapshot_from = tick
                 grew = False
                 if roster_changed.is_set() or seen_at:
                     roster_changed.clear()
@@ -87,6 +115,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
                 if cfg.aggregation == "p2p" and cfg.comm_range > 0:
                     xy = fields["poses"][:2]  # the same in-range rule as engine.train.SwarmTable
                     fields["in_range"] = np.hypot(xy[0][:, None] - xy[0], xy[1][:, None] - xy[1]) <= cfg.comm_range
+                bus.tick_guard.advance(tick)  # acts outside the window around this tick are refused
                 bus.put(tick_key, "tick", **fields)
                 until = clock_start + (tick + 1) * period if cfg.clock == "realtime" else None
                 _collect_acts(acts, tick, lockstep, robots, last_actions, record, membership, node,
@@ -108,10 +137,58 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
     return tick
 
 
-def _wait_to_start(cfg: Config, membership: Membership, node: NodeRuntime, timeout: float) -> bool:
-    """Every planned agent (and the coordinator) present, then SETTLE_S for their declarations to spread."""
+def snapshot_dir(out: Path) -> Path:
+    return out / "world"
+
+
+def _save_snapshot(out, run_id, record, since, tick, episode, iteration, world, join_rng, robots, lockstep,
+                   last_actions) -> None:
+    """The record rows [since, tick) as a chunk, then the state (atomically, naming the chunks it needs)."""
+    folder = snapshot_dir(out)
+    buf = io.BytesIO()
+    np.savez(buf, rewards=record.rewards[since:tick], inside=record.inside[since:tick],
+             avoiding=record.avoiding[since:tick], present=record.present[since:tick])
+    rundir.atomic_write_bytes(folder / f"record-{since}.npz", buf.getvalue())
+    state = {"schema": SNAPSHOT_SCHEMA, "run_id": run_id, "tick": tick, "episode": episode, "iteration": iteration,
+             "poses": world.poses.copy(), "rng": world.rng.bit_generator.state,
+             "join_rng": join_rng.bit_generator.state, "violations": world.violations,
+             "avoiding_ticks": world.avoiding_ticks.copy(), "robots": dict(robots), "lockstep": list(lockstep),
+             "last_actions": last_actions.copy(), "members": [dict(m) for m in record.members],
+             "robot_ids": dict(record.robot_ids), "late": (record.late_ticks, record.late_acts, record.deadline_misses)}
+    rundir.atomic_write_bytes(folder / "snapshot.pkl", pickle.dumps(state))
+
+
+def _load_snapshot(out: Path, run_id: str, record: "_Record") -> dict | None:
+    """This run's snapshot (and its record rows put back into `record`), or None."""
+    try:
+        state = pickle.loads((snapshot_dir(out) / "snapshot.pkl").read_bytes())  # our own file, written atomically
+        if state.get("schema") != SNAPSHOT_SCHEMA or state.get("run_id") != run_id:
+            return None
+        for chunk in sorted(snapshot_dir(out).glob("record-*.npz"), key=lambda p: int(p.stem.split("-")[1])):
+            since = int(chunk.stem.split("-")[1])
+            if since >= state["tick"]:
+                continue
+            with np.load(chunk) as data:
+                width = data["rewards"].shape[1]
+                record._fit(width - 1)
+                rows = slice(since, since + data["rewards"].shape[0])
+                for name in ("rewards", "inside", "avoiding", "present"):
+                    getattr(record, name)[rows, :width] = data[name]
+    except (OSError, ValueError, KeyError, EOFError, pickle.UnpicklingError) as exc:
+        if not isinstance(exc, FileNotFoundError):
+            log.warning("world: cannot resume from %s: %s", snapshot_dir(out) / "snapshot.pkl", exc)
+        return None
+    record.members, record.robot_ids = state["members"], state["robot_ids"]
+    record.late_ticks, record.late_acts, record.deadline_misses = state["late"]
+    return state
+
+
+def _wait_to_start(cfg: Config, membership: Membership, node: NodeRuntime, timeout: float,
+                   resuming: bool = False) -> bool:
+    """Every planned agent (one, when resuming) and the coordinator present, then SETTLE_S for their
+    declarations to spread."""
     deadline = time.monotonic() + timeout
-    needed = [("agent", cfg.agents)] + ([("coordinator", 1)] if cfg.aggregation == "coordinator" else [])
+    needed = [("agent", 1 if resuming else cfg.agents)] + ([("coordinator", 1)] if cfg.aggregation == "coordinator" else [])
     for role, count in needed:
         while not membership.wait_for(role, count, timeout=0.2):
             if node.stop.is_set() or time.monotonic() > deadline:
@@ -161,6 +238,7 @@ def _collect_acts(acts, tick, lockstep, robots, last_actions, record, membership
             message = item[1]
             agent = message["agent"]
             if agent not in robots:
+                node.bus.reject("unknown_sender", f"act from {agent!r}, not a robot of this run")
                 continue
             last_actions[robots[agent]] = message["action"]  # a late action applies on the next tick
             if message["tick"] == tick and agent in waiting:

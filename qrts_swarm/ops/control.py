@@ -1,0 +1,151 @@
+"""Control of a live run from another process: find it, join its bus, ask its launcher to spawn/kill/stop/cont.
+
+    from qrts_swarm.ops.control import Control
+    with Control("runs/first") as ctl:            # a run directory (run.json) or a run id with connect=[...]
+        ctl.kill("a1")                            # SIGKILL, through the launcher (the supervisor)
+        ctl.spawn("a1")                           # a new agent process with that id (it resumes its checkpoint)
+        [m["id"] for m in ctl.list() if m["alive"]]
+
+A directive is a `ctl` message on `ctl/req/launcher`; the launcher answers on `ctl/reply/<request_id>`.
+The request is re-sent (same request_id; the launcher answers a repeat from its cache) until a reply
+comes, because a reply can be published before this client's subscription has reached the launcher.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from qrts_swarm.bus import Bus, BusError, Inbox, Membership, SessionOptions, keys
+
+LAUNCHER_ID = "launcher"  # nodes.launcher.LAUNCHER_ID (ops does not import nodes)
+REQUEST_TIMEOUT_S = 5.0
+RESEND_EVERY_S = 0.5
+
+
+class OpsError(RuntimeError):
+    """A live-run operation failed; the message is one line naming what and why."""
+
+
+@dataclass(frozen=True)
+class RunRef:
+    """Where a live run is: its id, the endpoints to connect to and (if known) its directory."""
+
+    run_id: str
+    connect: tuple[str, ...]
+    out: Path | None = None
+
+
+def resolve(run: str | os.PathLike, connect: tuple[str, ...] | list[str] = ()) -> RunRef:
+    """`run`: a run directory (or its run.json), whose endpoint is used unless `connect` is given; else a run id."""
+    path = Path(run)
+    run_json = path / "run.json" if path.is_dir() else path if path.name == "run.json" else None
+    if run_json is not None:
+        try:
+            data = json.loads(run_json.read_text())
+            run_id, endpoint = data["run_id"], data["endpoint"]
+        except FileNotFoundError:
+            raise OpsError(f"--run {run}: no run.json in it; pass a run directory of `qrts-swarm run` or a run id") from None
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise OpsError(f"--run {run}: {run_json} is not a run.json of `qrts-swarm run` ({exc})") from None
+        return RunRef(run_id, tuple(connect) or (endpoint,), run_json.parent)
+    try:
+        keys.check_id(str(run), "run id")
+    except keys.BadKey as exc:
+        raise OpsError(f"--run {run}: neither a run directory nor a run id ({exc})") from None
+    if not connect:
+        raise OpsError(f"--run {run}: a bare run id needs --connect ENDPOINT (or pass the run directory)")
+    return RunRef(str(run), tuple(connect))
+
+
+def open_bus(ref: RunRef, options: SessionOptions | None = None, name: str = "ops") -> Bus:
+    """A client session on the run (role "monitor", a unique id); --listen given: the options as they are."""
+    opts = options or SessionOptions()
+    if not opts.connect:
+        opts = SessionOptions(mode=opts.mode, connect=list(ref.connect), listen=opts.listen,
+                              config_file=opts.config_file, lease_ms=opts.lease_ms)
+    if opts.mode == "peer" and not opts.listen:  # a tool is a leaf: one link to the router, no mesh
+        opts = SessionOptions(mode="client", connect=opts.connect, config_file=opts.config_file, lease_ms=opts.lease_ms)
+    try:
+        return Bus.open(opts.validate(), ref.run_id, "monitor", f"{name}-{os.getpid()}-{secrets.token_hex(3)}")
+    except BusError as exc:
+        raise OpsError(str(exc)) from None
+
+
+def new_request_id() -> str:
+    return f"r{int(time.time() * 1000)}-{secrets.token_hex(4)}"
+
+
+def request(bus: Bus, op: str, args: dict[str, Any] | None = None, *, target: str = LAUNCHER_ID,
+            timeout: float = REQUEST_TIMEOUT_S) -> dict[str, Any]:
+    """Send one ctl directive to `target` and return the reply's result; OpsError if refused or unanswered."""
+    request_id = new_request_id()
+    replies = bus.inbox(keys.ctl_reply(bus.run_id, request_id), "reply")
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        bus.put(keys.ctl(bus.run_id, target), "ctl", op=op, target=target, args=args or {}, request_id=request_id)
+        item = replies.get(min(RESEND_EVERY_S, max(0.0, deadline - time.monotonic())))
+        if item is not None:
+            reply = item[1]
+            if not reply["ok"]:
+                raise OpsError(f"{op}: {reply.get('error', 'refused')}")
+            return dict(reply.get("result") or {})
+    raise OpsError(f"{op}: no answer from {target} of run {bus.run_id} within {timeout:.0f} s "
+                   f"(is `qrts-swarm run` still running? check --connect)")
+
+
+@dataclass
+class Control:
+    """A control session on a live run (a context manager; `close()` ends the session)."""
+
+    run: str | os.PathLike
+    options: SessionOptions | None = None
+    timeout: float = REQUEST_TIMEOUT_S
+    ref: RunRef = field(init=False)
+    bus: Bus = field(init=False)
+
+    needs_launcher = True  # class setting: fault directives go to every node, not through the launcher
+
+    def __post_init__(self) -> None:
+        self.ref = resolve(self.run, self.options.connect if self.options else ())
+        self.bus = open_bus(self.ref, self.options, "ctl")
+        self.membership = Membership(self.bus)
+        if self.needs_launcher and not self.membership.wait_for("launcher", 1, timeout=self.timeout):
+            self.bus.close()
+            raise OpsError(f"run {self.ref.run_id}: no launcher on {', '.join(self.ref.connect)} within "
+                           f"{self.timeout:.0f} s (ctl needs the `qrts-swarm run` that started the run)")
+
+    def list(self) -> list[dict[str, Any]]:
+        """Every node: id, role, pid, host, alive (token), started_by (launcher | external), running."""
+        return request(self.bus, "list", timeout=self.timeout)["members"]
+
+    def spawn(self, agent_id: str | None = None, role: str = "agent") -> dict[str, Any]:
+        """Start a new process: an agent (a fresh id a<k> if None; a known id resumes its checkpoint),
+        or the world / coordinator again after a kill."""
+        return request(self.bus, "spawn", {"role": role, **({"id": agent_id} if agent_id else {})}, timeout=self.timeout)
+
+    def kill(self, node_id: str) -> dict[str, Any]:
+        """SIGKILL (kill -9) one node by id."""
+        return request(self.bus, "kill", {"id": node_id}, timeout=self.timeout)
+
+    def stop(self, node_id: str) -> dict[str, Any]:
+        """SIGSTOP one node (it hangs; its token goes after one lease)."""
+        return request(self.bus, "stop", {"id": node_id}, timeout=self.timeout)
+
+    def cont(self, node_id: str) -> dict[str, Any]:
+        """SIGCONT a stopped node."""
+        return request(self.bus, "cont", {"id": node_id}, timeout=self.timeout)
+
+    def close(self) -> None:
+        self.bus.close()
+
+    def __enter__(self) -> "Control":
+        return self
+
+    def __exit__(self, *_exc: Any) -> None:
+        self.close()
