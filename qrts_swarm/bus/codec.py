@@ -5,7 +5,8 @@
 
 Each schema below is data (field -> `Spec`), read by the one validator that `encode` runs before
 packing and `decode` runs after unpacking, so a sender cannot emit what a receiver would refuse.
-A refused payload raises `Rejected(reason, detail)`; `reason` is one of `REASONS`.
+A refused payload raises `Rejected(reason, detail)`; `reason` is one of `REASONS` (or, from a node's
+own checks, `NODE_REASONS`).
 
 Wire format of an array: a map {"dtype": "<f8" | "<i4" | "|b1", "shape": [d0, ...], "data": bin}
 (little-endian, C order; `|b1` is one byte 0/1 per element). `decode` returns read-only numpy views
@@ -39,6 +40,14 @@ REASONS = (
     "unknown_field", "bad_type", "bad_shape", "non_finite", "out_of_range", "bad_id", "duplicate",
     "id_mismatch",
 )
+# Reasons only a node can decide (it knows the current tick and the members); counted like REASONS.
+NODE_REASONS = ("stale_tick", "future_tick", "unknown_sender")
+# A tick-stamped message (tick, act, q_rows, qsw_rows) is accepted only within this many ticks of the
+# receiver's current tick: behind, a slow (e.g. SIGSTOPped) member's late rows; ahead, a message sent
+# just before the receiver saw that tick. Outside: "stale_tick" / "future_tick" (Bus.tick_guard).
+TICK_BEHIND = 100
+TICK_AHEAD = 4
+TICK_GUARDED_KINDS = frozenset({"tick", "act", "q_rows", "qsw_rows"})
 
 
 class Rejected(ValueError):

@@ -11,7 +11,7 @@ CLI commands reuse the same options with the `add_click_options` decorator:
 
 Options (and what they map to in the Zenoh config; the same in every node):
     --mode peer|client|router        mode                        (default peer)
-    --connect ENDPOINT (repeatable)  connect/endpoints
+    --connect ENDPOINT (repeatable)  connect/endpoints           (a peer: connect/exit_on_failure, fails after 3 s)
     --listen ENDPOINT (repeatable)   listen/endpoints            (default: none; a router gets tcp/127.0.0.1:7447)
     --zenoh-config FILE              a JSON5 Zenoh config used as the base; the options above override it
     --lease-ms MS                    transport/link/tx/lease     (default 1000: a SIGSTOPped peer is dropped in ~1 s)
@@ -37,6 +37,7 @@ import zenoh
 MODES = ("peer", "client", "router")
 DEFAULT_LEASE_MS = 1000
 DEFAULT_ROUTER_PORT = 7447
+PEER_CONNECT_TIMEOUT_MS = 3000  # a peer whose --connect endpoint does not answer in this long fails to open
 # Zenoh sends keep-alives lease/KEEP_ALIVE times per lease: 4 per second with the 1 s lease.
 KEEP_ALIVE_PER_LEASE = 4
 _IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
@@ -67,7 +68,7 @@ class SessionOptions:
             check_endpoint(endpoint, "--connect", allow_port_zero=False)
         for endpoint in self.listen:
             check_endpoint(endpoint, "--listen", allow_port_zero=True)
-        if self.mode == "client" and not self.connect:
+        if self.mode == "client" and not self.connect and not self.config_file:  # a file may list them
             raise BusError("--mode client needs at least one --connect ENDPOINT (a router or peer), e.g. tcp/127.0.0.1:7447")
         return self
 
@@ -119,20 +120,30 @@ def build_config(opts: SessionOptions) -> zenoh.Config:
                            f"{_first_line(exc)}; fix the file or drop the option") from None
     else:
         config = zenoh.Config()
-    listen = list(opts.listen)
+    # Endpoints a config file lists (a list; Zenoh's default is a per-mode map) stand unless the options give some.
+    file_listen = _config_value(config, "listen/endpoints") if opts.config_file else None
+    file_connect = _config_value(config, "connect/endpoints") if opts.config_file else None
+    listen = list(opts.listen) or (file_listen if isinstance(file_listen, list) else [])
+    connect = list(opts.connect) or (file_connect if isinstance(file_connect, list) else [])
     if opts.mode == "router" and not listen:
         listen = [loopback_endpoint(DEFAULT_ROUTER_PORT)]
     config.insert_json5("mode", json.dumps(opts.mode))
-    config.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+    config.insert_json5("connect/endpoints", json.dumps(connect))
     # An empty list overrides Zenoh's default of listening on every interface (tcp/[::]:0).
     config.insert_json5("listen/endpoints", json.dumps(listen))
     if _config_value(config, "scouting/multicast/enabled") is None:
         config.insert_json5("scouting/multicast/enabled", "false")
     multicast = _config_value(config, "scouting/multicast/enabled")
-    if not opts.connect and not multicast and _config_value(config, "scouting/delay") is None:
+    if not connect and not multicast and _config_value(config, "scouting/delay") is None:
         # Nothing to wait for: open would sleep scouting/delay (500 ms). With --connect the delay is kept:
         # open then returns once the endpoint is connected (~3 ms), so the first put is not lost.
         config.insert_json5("scouting/delay", "0")
+    if opts.mode == "peer" and connect and _config_value(config, "connect/exit_on_failure") is None:
+        # A peer's --connect is its way into the run (the local router): unreachable is an error, not a
+        # silent retry for ever. Routers keep retrying other machines' routers, which may start later.
+        config.insert_json5("connect/exit_on_failure", "true")
+        if _config_value(config, "connect/timeout_ms") is None:
+            config.insert_json5("connect/timeout_ms", str(PEER_CONNECT_TIMEOUT_MS))
     config.insert_json5("transport/link/tx/lease", str(opts.lease_ms))
     config.insert_json5("transport/link/tx/keep_alive", str(KEEP_ALIVE_PER_LEASE))
     return config
@@ -227,6 +238,6 @@ def _explain_open_error(opts: SessionOptions, exc: zenoh.ZError) -> str:
         bad = next((ep for ep in opts.listen if ep in text), ", ".join(opts.listen) or "tcp/127.0.0.1:7447")
         return f"--listen {bad}: cannot listen there (port in use?); pick a free port or stop the process using it"
     if "Unable to connect" in text:
-        return (f"--connect {', '.join(opts.connect)}: nothing answers (mode={opts.mode} needs a reachable "
+        return (f"--connect {', '.join(opts.connect) or '(from --zenoh-config)'}: nothing answers (mode={opts.mode} needs a reachable "
                 f"router or peer); start it first or fix the address")
     return f"cannot open a Zenoh session (mode={opts.mode}): {_first_line(exc)}"

@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import logging
 import os
 import tempfile
 from pathlib import Path
@@ -25,6 +26,7 @@ import numpy as np
 
 from qrts_swarm.core.state import N_ACTIONS, N_STATES
 
+log = logging.getLogger("qrts_swarm.engine.rundir")
 SUMMARY_SCHEMA = "qrts-swarm/summary/1"
 TABLES_SCHEMA = "qrts-swarm/tables/1"
 
@@ -76,14 +78,40 @@ def q_swarm_sha256(q_swarm: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(q_swarm, dtype=np.float64).tobytes()).hexdigest()
 
 
-def save_tables(path: str | Path, q: np.ndarray, meta: dict[str, Any], q_local: np.ndarray | None = None) -> None:
-    """Write a table file: array `q` (S, 3) float64, optional `q_local`, and a JSON `meta` string."""
+def previous_path(path: str | Path) -> Path:
+    """Where a checkpoint's previous version is kept: `<dir>/<stem>.prev.npz`."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}.prev{path.suffix}")
+
+
+def _rotate(path: Path) -> None:
+    """Make the current file the previous one, atomically, keeping the current one in place (hard link, then
+    rename over `.prev`), so that at every instant both names hold complete files or are absent."""
+    if not path.exists():
+        return
+    prev = previous_path(path)
+    link = path.with_name(f".{prev.name}.{os.getpid()}.link")
+    link.unlink(missing_ok=True)
+    try:
+        os.link(path, link)
+    except OSError:  # no hard links on this file system: copy (still atomic under the final name)
+        atomic_write_bytes(prev, path.read_bytes())
+        return
+    os.replace(link, prev)
+
+
+def save_tables(path: str | Path, q: np.ndarray, meta: dict[str, Any], q_local: np.ndarray | None = None, *,
+                keep_previous: bool = False) -> None:
+    """Write a table file: array `q` (S, 3) float64, optional `q_local`, and a JSON `meta` string.
+    keep_previous: first rotate the current file to `previous_path(path)` (checkpoints; see load_checkpoint)."""
     arrays = {"q": np.ascontiguousarray(q, dtype=np.float64),
               "meta": np.array(json.dumps({"schema": TABLES_SCHEMA, **meta}, default=_json_default))}
     if q_local is not None:
         arrays["q_local"] = np.ascontiguousarray(q_local, dtype=np.float64)
     buf = io.BytesIO()
     np.savez(buf, **arrays)
+    if keep_previous:
+        _rotate(Path(path))
     atomic_write_bytes(path, buf.getvalue())
 
 
@@ -104,6 +132,25 @@ def load_tables(path: str | Path) -> tuple[np.ndarray, dict[str, Any], np.ndarra
         raise CheckpointError(f"{path}: array q has shape {q.shape} or non-finite values; "
                               f"expected finite ({N_STATES}, {N_ACTIONS})")
     return q, meta, q_local
+
+
+def load_checkpoint(path: str | Path) -> tuple[np.ndarray, dict[str, Any], np.ndarray | None, Path]:
+    """load_tables of a checkpoint, falling back to its previous version: (q, meta, q_local, the file used).
+    A bad current file is logged in one line naming it; CheckpointError if neither file is readable."""
+    path = Path(path)
+    prev = previous_path(path)
+    try:
+        return (*load_tables(path), path)
+    except CheckpointError as exc:
+        if not prev.exists():
+            raise
+        first = str(exc)
+    try:
+        q, meta, q_local = load_tables(prev)
+    except CheckpointError as exc:
+        raise CheckpointError(f"{first}; and the previous checkpoint is bad too: {exc}") from None
+    log.error("%s; using the previous checkpoint %s (tick %s)", first, prev, meta.get("tick"))
+    return q, meta, q_local, prev
 
 
 def write_rewards(path: str | Path, rewards: np.ndarray, inside: np.ndarray) -> None:

@@ -11,16 +11,24 @@ Adding a benchmark: decorate `def bench_x(quick: bool) -> dict` with @benchmark(
 holds "cases", a list of dicts, each with the figures as {"median", "min", "max"} dicts. The
 distributed lockstep ("bus": ticks/s, bytes per tick, process memory) registers here, from the
 module that builds the distributed nodes.
+The distributed benchmarks (bus_lockstep, bus_bytes, bus_memory) run `qrts-swarm run --engine bus`
+in a subprocess and read its summary.json (ticks/s from the world's own clock, which starts at the
+first tick, so process start-up is excluded) and the processes' VmHWM from /proc.
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
+import json
 import os
 import platform
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -221,6 +229,122 @@ def bench_train(quick: bool) -> dict:
             "cases": cases}
 
 
+BUS_AGENTS = (1, 4, 8)
+BUS_AGGREGATIONS = ("coordinator", "p2p")
+MEMORY_POLL_S = 0.2
+
+
+def bus_run(agents: int, aggregation: str, iterations: int, seed: int = 0) -> tuple[dict, dict[str, int]]:
+    """One `qrts-swarm run --engine bus` in a subprocess: (its summary.json, peak VmHWM in kB by node name
+    (router, world, coordinator, a0, ...), sampled from /proc while it runs; VmHWM only grows)."""
+    with tempfile.TemporaryDirectory(prefix="qrts-bench-") as tmp:
+        out = Path(tmp) / "run"
+        proc = subprocess.Popen([sys.executable, "-m", "qrts_swarm", "run", "--engine", "bus", "--quiet",
+                                 "--agents", str(agents), "--episodes", "1", "--iterations", str(iterations),
+                                 "--aggregation", aggregation, "--seed", str(seed), "--out", str(out)],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        peaks: dict[str, int] = {}
+        while proc.poll() is None:
+            for name, kb in _children_hwm(proc.pid).items():
+                peaks[name] = max(kb, peaks.get(name, 0))
+            time.sleep(MEMORY_POLL_S)
+        if proc.returncode != 0:
+            raise RuntimeError(f"bus run failed ({proc.returncode}): {proc.stderr.read().decode()[-1000:]}")
+        return json.loads((out / "summary.json").read_text()), peaks
+
+
+def _children_hwm(parent: int) -> dict[str, int]:
+    """VmHWM (kB) of the direct children of `parent`, named by their role (`--id` for agents)."""
+    found = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            status = Path(f"/proc/{entry}/status").read_text()
+            args = Path(f"/proc/{entry}/cmdline").read_bytes().decode().split("\0")
+        except OSError:
+            continue
+        fields = dict(line.split(":", 1) for line in status.splitlines() if ":" in line)
+        if int(fields.get("PPid", "0")) != parent or "VmHWM" not in fields or "qrts_swarm" not in args:
+            continue
+        role = args[args.index("qrts_swarm") + 1]
+        name = args[args.index("--id") + 1] if "--id" in args else role
+        found[name] = int(fields["VmHWM"].split()[0])
+    return found
+
+
+@benchmark("bus_lockstep")
+def bench_bus_lockstep(quick: bool) -> dict:
+    """Lockstep ticks/s of the distributed run (one process per agent on Zenoh) beside train() on the
+    same configuration, interleaved; ratio = bus median / in-process median (< 1: the bus is slower)."""
+    from qrts_swarm.engine.train import train
+
+    iterations, repeats = (300, 1) if quick else (1000, 3)
+    cases = []
+    for aggregation in BUS_AGGREGATIONS:
+        for agents in BUS_AGENTS:
+            def bus() -> float:
+                return bus_run(agents, aggregation, iterations)[0]["ticks_per_s"]
+
+            def inprocess() -> float:
+                result = train(Config(agents=agents, episodes=1, iterations=iterations, aggregation=aggregation))
+                return result.ticks / result.wall_s
+
+            bus_samples, inprocess_samples = interleaved(bus, inprocess, repeats)
+            bus_s, inprocess_s = summary(bus_samples), summary(inprocess_samples)
+            cases.append({"agents": agents, "aggregation": aggregation, "iterations": iterations, "unit": "ticks/s",
+                          "bus": bus_s, "inprocess": inprocess_s, "ratio": bus_s["median"] / inprocess_s["median"]})
+    return {"description": "lockstep ticks/s, `qrts-swarm run --engine bus` (world's clock, from its first tick) "
+                           "vs train() in process, same Config", "cases": cases}
+
+
+@benchmark("bus_bytes")
+def bench_bus_bytes(quick: bool) -> dict:
+    """Bytes and messages sent on the bus per tick per agent (every node's `out` counters) beside
+    publishing each agent's whole table every tick; ratio = whole tables / ours (> 1: ours sends less)."""
+    from qrts_swarm.bus.codec import encode
+    from qrts_swarm.core.state import N_ACTIONS, N_STATES
+
+    iterations = 300 if quick else 1000
+    whole = len(encode("table", tick=0, owner="a0", q=np.zeros((N_STATES, N_ACTIONS))))
+    cases = []
+    for aggregation in BUS_AGGREGATIONS:
+        for agents in BUS_AGENTS:
+            sent = bus_run(agents, aggregation, iterations)[0]
+            ticks, out = sent["iterations"], sent["bus"]["out"]
+            per = ticks * agents
+            lockstep_kinds = {k: v for k, v in out.items() if k in ("tick", "act", "q_rows", "qsw_rows")}
+            case = {"agents": agents, "aggregation": aggregation, "ticks": ticks,
+                    "bytes_per_tick_per_agent": sum(v["bytes"] for v in out.values()) / per,
+                    "messages_per_tick_per_agent": sum(v["messages"] for v in out.values()) / per,
+                    "lockstep_bytes_per_tick_per_agent": sum(v["bytes"] for v in lockstep_kinds.values()) / per,
+                    "by_kind_bytes_per_tick_per_agent": {k: v["bytes"] / per for k, v in sorted(out.items())},
+                    "whole_table_bytes": whole}
+            case["ratio"] = whole / case["lockstep_bytes_per_tick_per_agent"]
+            cases.append(case)
+    return {"description": "bytes/messages put on the bus per tick per agent (all kinds; lockstep kinds: tick, "
+                           "act, q_rows, qsw_rows) vs one whole 162x3 float64 table per agent per tick, same codec; "
+                           "one run each (the traffic is deterministic but for metrics)", "cases": cases}
+
+
+@benchmark("bus_memory")
+def bench_bus_memory(quick: bool) -> dict:
+    """Peak resident memory (VmHWM) of the world server, the coordinator and the agent processes."""
+    iterations, repeats = (300, 1) if quick else (1000, 3)
+    cases = []
+    for agents in (4, 8):
+        world, coordinator, agent = [], [], []
+        for _ in range(repeats):
+            peaks = bus_run(agents, "coordinator", iterations)[1]
+            world.append(peaks["world"] / 1024)
+            coordinator.append(peaks["coordinator"] / 1024)
+            agent.extend(kb / 1024 for name, kb in peaks.items() if name.startswith("a") and name[1:].isdigit())
+        cases.append({"agents": agents, "aggregation": "coordinator", "iterations": iterations, "unit": "MiB",
+                      "world": summary(world), "coordinator": summary(coordinator), "agent": summary(agent)})
+    return {"description": "VmHWM of each process of a coordinator-mode bus run, sampled every "
+                           f"{MEMORY_POLL_S} s (agent: over every agent process of every run)", "cases": cases}
+
+
 def run_benchmarks(quick: bool = False, only: list[str] | None = None,
                    progress: Callable[[str], None] | None = None) -> dict:
     """Run the selected benchmarks (all by default): {"machine", "quick", "benchmarks": {name: result}}."""
@@ -254,11 +378,25 @@ def format_report(report: dict) -> str:
         if "note" in result:
             lines.append(f"  note: {result['note']}")
         for case in result["cases"]:
-            if "ratio" in case:
+            if "ours" in case:
                 o, t = case["ours"], case["theirs"]
                 lines.append(f"  N={case['robots']:>3}  ours {o['median']:9.1f} [{o['min']:.1f}-{o['max']:.1f}]  "
                              f"rps {t['median']:9.1f} [{t['min']:.1f}-{t['max']:.1f}] {case['unit']}  "
                              f"ratio {case['ratio']:.1f}x  {_outcomes(case)}")
+            elif "bus" in case:
+                b, i = case["bus"], case["inprocess"]
+                lines.append(f"  {case['aggregation']:>11} agents={case['agents']}  bus {b['median']:7.0f} "
+                             f"[{b['min']:.0f}-{b['max']:.0f}]  inprocess {i['median']:7.0f} [{i['min']:.0f}-{i['max']:.0f}] "
+                             f"ticks/s  ratio {case['ratio']:.2f}")
+            elif "whole_table_bytes" in case:
+                lines.append(f"  {case['aggregation']:>11} agents={case['agents']}  "
+                             f"{case['bytes_per_tick_per_agent']:7.0f} B and {case['messages_per_tick_per_agent']:.2f} msgs "
+                             f"per tick per agent (lockstep {case['lockstep_bytes_per_tick_per_agent']:.0f} B)  "
+                             f"whole table {case['whole_table_bytes']} B  ratio {case['ratio']:.1f}x")
+            elif "world" in case:
+                w, c, a = case["world"], case["coordinator"], case["agent"]
+                lines.append(f"  agents={case['agents']}  world {w['median']:.1f} [{w['min']:.1f}-{w['max']:.1f}]  "
+                             f"coordinator {c['median']:.1f}  agent {a['median']:.1f} [{a['min']:.1f}-{a['max']:.1f}] MiB")
             else:
                 s = case["ticks_per_s"]
                 lines.append(f"  agents={case['agents']}  {s['median']:8.0f} ticks/s [{s['min']:.0f}-{s['max']:.0f}]  "
