@@ -6,6 +6,7 @@
     keys.qsw(run)                  qrts/<run>/qsw               coordinator -> agents, one per tick
     keys.qsw_table(run)            qrts/<run>/qsw/table         queryable: the whole Q_sw
     keys.q_table(run, agent)       qrts/<run>/q/<agent>/table   queryable: an agent's whole Q_i
+    keys.qsw_member(run, agent)    qrts/<run>/qsw/member/<agent> queryable (coordinator): its copy of an agent's Q_i
     keys.config(run)               qrts/<run>/config            queryable (world): a `reply` whose result is the Config
     keys.alive(run, role, id)      qrts/<run>/alive/<role>/<id> liveliness token
     keys.metrics(run, role, id)    qrts/<run>/metrics/<role>/<id>
@@ -92,6 +93,15 @@ def qsw_table(run_id: str) -> str:
     return f"{root(run_id)}/qsw/table"
 
 
+def qsw_member(run_id: str, agent: str) -> str:
+    """The coordinator's copy of `agent`'s table: every row it published, for a restarted agent to catch up."""
+    return f"{root(run_id)}/qsw/member/{check_id(agent, 'agent id')}"
+
+
+def qsw_member_all(run_id: str) -> str:
+    return f"{root(run_id)}/qsw/member/*"
+
+
 def config(run_id: str) -> str:
     return f"{root(run_id)}/config"
 
@@ -155,6 +165,7 @@ _PARSERS: tuple[tuple[re.Pattern[str], str], ...] = tuple(
         (r"q/(?P<id>[A-Za-z0-9_-]{1,64})/table", "q_table"),
         (r"qsw", "qsw"),
         (r"qsw/table", "qsw_table"),
+        (r"qsw/member/(?P<id>[A-Za-z0-9_-]{1,64})", "qsw_member"),
         (r"config", "config"),
         (r"alive/(?P<role>[a-z]+)/(?P<id>[A-Za-z0-9_-]{1,64})", "alive"),
         (r"metrics/(?P<role>[a-z]+)/(?P<id>[A-Za-z0-9_-]{1,64})", "metrics"),

@@ -321,9 +321,18 @@ class Bus:
 
     def serve(self, key: str, kind: str, provide: Callable[[], dict[str, Any]]) -> zenoh.Queryable:
         """Answer every query on `key` with `encode(kind, **provide())` (e.g. a whole table)."""
+        return self.serve_each(key, kind, lambda _key: provide())
+
+    def serve_each(self, key_expr: str, kind: str,
+                   provide: Callable[[str], dict[str, Any] | None]) -> zenoh.Queryable:
+        """Answer queries on a wildcard `key_expr`: provide(the query's key) gives the fields, or None for no reply."""
         def on_query(query: zenoh.Query) -> None:
+            key = str(query.key_expr)
             try:
-                payload = encode(kind, **provide())
+                fields = provide(key)
+                if fields is None:
+                    return
+                payload = encode(kind, **fields)
             except Exception as exc:
                 log.exception("%s/%s: cannot answer query on %s", self.role, self.node_id, key)
                 query.reply_err(str(exc).encode())
@@ -331,7 +340,7 @@ class Bus:
             query.reply(key, payload)
             self._count("out", kind, len(payload))
 
-        queryable = self.session.declare_queryable(key, on_query)
+        queryable = self.session.declare_queryable(key_expr, on_query)
         self._declared.append(queryable)
         return queryable
 

@@ -6,7 +6,8 @@ One tick t, as engine.train does it for every agent at once:
   observe (eq. 2 update with the current Q_sw view) -> `q_rows` t (always one message: the barrier)
   -> coordinator: wait for `qsw_rows` t and apply it | p2p: wait for every live listed peer's
   `q_rows` t and recompute the changed rows of the own view (eq. 3) | independent: no wait
-  -> decide -> `act` t (with the recorded reward).
+  -> decide -> `act` t (with the recorded reward). A learner that does not decide at t (holding its
+  action, or avoiding) does not read the view there: it sends `act` t before that wait, not after.
 Missed row messages (a barrier deadline, a fault, a hang): at most once per RESYNC_EVERY_S the agent
 re-fetches by query what it missed (Q_sw, or the peers' tables), never otherwise, so a fault-free
 lockstep run is unchanged. Metrics carry a digest of the view (view_crc at view_tick, every
@@ -151,15 +152,26 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
             changed = learners.observe(message["distances"][sl], message["inside"][sl], message["nearby"][sl], view)
             states = NO_ROWS if changed[0] < 0 else changed
             bus.put(rows_key, "q_rows", tick=t, agent=agent_id, states=states, values=q_own[states])
-            if mode == "coordinator":
-                loop.barrier(t, {COORDINATOR_ID}, "coordinator", apply, lambda m: COORDINATOR_ID)
-            elif mode == "p2p":
+            if mode == "p2p":
                 swarm.set_rows(agent_id, states, q_own[states])
-                loop.barrier(t, set(members) - {agent_id}, "agent", apply, lambda m: m["agent"])
-                swarm.refresh()
+
+            def barrier(acted: bool) -> None:  # every row message of tick t in: the view is the engine's after t
+                if mode == "coordinator":
+                    loop.barrier(t, {COORDINATOR_ID}, "coordinator", apply, lambda m: COORDINATOR_ID, acted)
+                elif mode == "p2p":
+                    loop.barrier(t, set(members) - {agent_id}, "agent", apply, lambda m: m["agent"], acted)
+                    swarm.refresh()
+
+            # Only a deciding learner reads the view in decide(): one that holds or avoids acts first and
+            # takes the rows after (before its next observe), so the world steps while they travel.
+            acts_first = not learners.deciding[0]
+            if not acts_first:
+                barrier(acted=False)
             actions = learners.decide(view, message["training"])
             bus.put(act_key, "act", tick=t, agent=agent_id, action=int(actions[0]),
                     reward=float(learners.rewards[0]))
+            if acts_first:
+                barrier(acted=True)
             ticks_done += 1
             state["tick"] = t + 1
             if checkpoint_every and ticks_done % checkpoint_every == 0:
@@ -197,7 +209,10 @@ def _warm_start(bus: Bus, cfg: Config, agent_id: str, out: Path | None):
         try:  # the current checkpoint, else (logged) the previous one
             q, meta, _, _ = rundir.load_checkpoint(checkpoint_path(out, agent_id))
             if meta.get("run_id") == run_id:
-                return q, "checkpoint", int(meta.get("tick", 0)), q_swarm, peers
+                tick = int(meta.get("tick", 0))
+                if cfg.aggregation == "coordinator":
+                    q = _catch_up(bus, agent_id, q, tick)
+                return q, "checkpoint", tick, q_swarm, peers
             log.info("%s: %s is from run %s, not this one; not resuming", agent_id,
                      checkpoint_path(out, agent_id), meta.get("run_id"))
         except rundir.CheckpointError as exc:
@@ -207,6 +222,19 @@ def _warm_start(bus: Bus, cfg: Config, agent_id: str, out: Path | None):
     if peers:
         return swarm_aggregate(np.stack(list(peers.values()))), "peers", 0, None, peers
     return None, "zeros", 0, None, peers
+
+
+def _catch_up(bus: Bus, agent_id: str, q_checkpoint: np.ndarray, checkpoint_tick: int) -> np.ndarray:
+    """The checkpoint, or the coordinator's newer copy of this agent's table: after a kill -9 the rows
+    published since the last checkpoint live on in the coordinator, and the agent takes them back."""
+    replies = bus.get(keys.qsw_member(bus.run_id, agent_id), "table", timeout=1.0)
+    if not replies or replies[0][1]["tick"] < checkpoint_tick:
+        return q_checkpoint
+    q_copy = np.array(replies[0][1]["q"])
+    rows = int(np.any(q_copy != q_checkpoint, axis=1).sum())
+    if rows:
+        log.info("%s: took back %d row(s) published after the checkpoint of tick %d", agent_id, rows, checkpoint_tick)
+    return q_copy
 
 
 def _resync(bus: Bus, swarm: MemberTables | None, view: np.ndarray, loop: "_Loop", agent_id: str) -> None:
@@ -278,8 +306,9 @@ class _Loop:
                 keep.append(message)
         self.stash = keep
 
-    def barrier(self, tick: int, senders: set[str], role: str, apply, sender_of) -> None:
-        """Apply row messages until every live sender's message of `tick` is in (or deadline / newer tick)."""
+    def barrier(self, tick: int, senders: set[str], role: str, apply, sender_of, acted: bool = False) -> None:
+        """Apply row messages until every live sender's message of `tick` is in (or deadline / newer tick).
+        `acted`: this agent's act of `tick` is out, so tick + 1 may come first (kept for next_tick)."""
         keep = []
         for message in self.stash:
             if message["tick"] <= tick:
@@ -301,11 +330,12 @@ class _Loop:
                 continue
             message = item[1]
             if message["kind"] == "tick":
-                if message["tick"] > tick:  # the world moved on without us
+                if message["tick"] > tick:
                     self.next = message
-                    self.missed += 1
-                    self.unheard |= senders
-                    return
+                    if message["tick"] > tick + acted:  # the world moved on without us
+                        self.missed += 1
+                        self.unheard |= senders
+                        return
                 continue
             if message["tick"] > tick:
                 self.stash.append(message)

@@ -42,6 +42,15 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
                 return {"tick": state["tick"], "owner": COORDINATOR_ID, "q": swarm.view.copy()}
 
         bus.serve(keys.qsw_table(run_id), "table", whole_table)
+
+        def member_table(key: str) -> dict | None:
+            """A restarted agent gets back the rows it published after its last checkpoint."""
+            agent = keys.parse(key).node_id
+            with swarm.lock:
+                table = swarm.table_of(agent)
+                return None if table is None else {"tick": state["tick"], "owner": agent, "q": table.copy()}
+
+        bus.serve_each(keys.qsw_member_all(run_id), "table", member_table)
         world_starts = WorldStarts(bus)  # a restarted world replays ticks from its snapshot: count them again
         membership = Membership(bus, on_change=world_starts)
         starts_seen = world_starts.count
@@ -114,9 +123,10 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
                     continue
                 rows = item[1]
                 if rows["kind"] == "tick":
-                    if rows["tick"] > t:  # the world moved on: publish what we have
+                    if rows["tick"] > t:  # t + 1 is normal: agents that do not decide at t act before our rows
                         pending_tick = rows
-                        break
+                        if rows["tick"] > t + 1:  # the world moved on: publish what we have
+                            break
                     continue
                 if not from_member(rows):
                     continue

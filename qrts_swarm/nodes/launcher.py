@@ -43,7 +43,7 @@ from qrts_swarm.nodes.world import load_record
 
 log = logging.getLogger("qrts_swarm.nodes.launcher")
 GRACE_S = 2.0  # SIGTERM -> SIGKILL
-ROUTER_READY_S = 10.0
+ROUTER_READY_S = 30.0
 LAUNCHER_ID = "launcher"
 WORLD_GONE_S = 120.0  # a world killed by a signal and not spawned again within this long ends the run
 CTL_OPS = ("list", "spawn", "kill", "stop", "cont")
