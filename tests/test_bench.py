@@ -41,3 +41,29 @@ def test_unknown_benchmark_is_a_usage_error():
     result = CliRunner().invoke(cli, ["bench", "--only", "nope"])
     assert result.exit_code == 2
     assert "unknown benchmark" in result.output
+
+
+def test_bus_run_reports_ticks_and_every_process_peak_memory():
+    # the distributed benchmarks' one run: the world's ticks/s and a VmHWM for each node process
+    summary, peaks = bench.bus_run(agents=2, aggregation="coordinator", iterations=60)
+    assert summary["iterations"] == 60 and summary["ticks_per_s"] > 0
+    assert summary["bus"]["out"]["act"]["messages"] == 2 * 60
+    assert {"world", "coordinator", "a0", "a1"} <= set(peaks)
+    assert all(kb > 10_000 for kb in peaks.values())  # a Python process with numpy and zenoh: > 10 MB resident
+
+
+def test_bus_cases_are_formatted():
+    figure = {"median": 2.0, "min": 1.0, "max": 3.0, "n": 3}
+    report = {"machine": {"nproc": 2, "cpu": "c", "python": "3", "numpy": "2", "osqp": "1", "cvxopt": "1"},
+              "quick": True, "benchmarks": {
+                  "bus_lockstep": {"description": "d", "cases": [
+                      {"agents": 8, "aggregation": "p2p", "bus": figure, "inprocess": figure, "ratio": 1.0}]},
+                  "bus_bytes": {"description": "d", "cases": [
+                      {"agents": 8, "aggregation": "p2p", "bytes_per_tick_per_agent": 500.0,
+                       "messages_per_tick_per_agent": 4.0, "lockstep_bytes_per_tick_per_agent": 450.0,
+                       "whole_table_bytes": 3979, "ratio": 8.8}]},
+                  "bus_memory": {"description": "d", "cases": [
+                      {"agents": 8, "world": figure, "coordinator": figure, "agent": figure}]}}}
+    text = bench.format_report(report)
+    assert "p2p agents=8  bus       2" in text and "whole table 3979 B  ratio 8.8x" in text
+    assert "agents=8  world 2.0 [1.0-3.0]" in text

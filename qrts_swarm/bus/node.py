@@ -21,6 +21,7 @@ and also filters `get` replies (a partition cuts table queries too). Control and
 
 from __future__ import annotations
 
+import functools
 import heapq
 import itertools
 import logging
@@ -321,20 +322,21 @@ class Bus:
 
     def serve(self, key: str, kind: str, provide: Callable[[], dict[str, Any]]) -> zenoh.Queryable:
         """Answer every query on `key` with `encode(kind, **provide())` (e.g. a whole table)."""
-        return self.serve_each(key, kind, lambda _key: provide())
+        return self.serve_each(key, kind, lambda _query_key: (key, provide()))
 
     def serve_each(self, key_expr: str, kind: str,
-                   provide: Callable[[str], dict[str, Any] | None]) -> zenoh.Queryable:
-        """Answer queries on a wildcard `key_expr`: provide(the query's key) gives the fields, or None for no reply."""
+                   provide: Callable[[str], tuple[str, dict[str, Any]] | None]) -> zenoh.Queryable:
+        """Answer queries on `key_expr` (may be a wildcard): provide(the query's key expression) gives
+        (the concrete key to reply on, the fields), or None for no reply."""
         def on_query(query: zenoh.Query) -> None:
-            key = str(query.key_expr)
             try:
-                fields = provide(key)
-                if fields is None:
+                answer = provide(str(query.key_expr))
+                if answer is None:
                     return
+                key, fields = answer
                 payload = encode(kind, **fields)
             except Exception as exc:
-                log.exception("%s/%s: cannot answer query on %s", self.role, self.node_id, key)
+                log.exception("%s/%s: cannot answer query on %s", self.role, self.node_id, key_expr)
                 query.reply_err(str(exc).encode())
                 return
             query.reply(key, payload)
@@ -442,11 +444,8 @@ class Bus:
 
     @staticmethod
     def _senders(key: str) -> tuple[str, ...]:
-        try:
-            parsed = keys.parse(key)
-        except keys.BadKey:
-            return ()
-        return tuple(s for s in (parsed.node_id, parsed.channel) if s)
+        parsed = _parsed(key)
+        return () if parsed is None else tuple(s for s in (parsed.node_id, parsed.channel) if s)
 
     def _should_log(self, reason: str) -> bool:
         now = time.monotonic()
@@ -459,7 +458,13 @@ class Bus:
 
 def _key_id(key: str) -> str | None:
     """The node/request id a key carries (checked against the payload's id field), if any."""
+    parsed = _parsed(key)
+    return None if parsed is None else parsed.node_id
+
+
+@functools.lru_cache(maxsize=1024)  # a node hears a few dozen keys, each on every tick; bounded against key floods
+def _parsed(key: str) -> keys.ParsedKey | None:
     try:
-        return keys.parse(key).node_id
+        return keys.parse(key)
     except keys.BadKey:
         return None

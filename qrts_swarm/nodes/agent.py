@@ -180,8 +180,8 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
             if t % DIGEST_EVERY == 0:  # every agent publishes at the same ticks: views comparable by a monitor
                 digest.update(view_tick=t, view_crc=table_digest(view))
                 node.publish_metrics(t + 1, epsilon=epsilon, **figures())
-            else:
-                node.tick_done(t + 1, epsilon=epsilon, **figures())
+            elif node.metrics_due():
+                node.publish_metrics(t + 1, epsilon=epsilon, **figures())
         save(state["tick"], "exit")
     finally:
         node.finish({"ticks": ticks_done})

@@ -105,9 +105,12 @@ class NodeRuntime:
 
     def tick_done(self, tick: int, **figures: float) -> None:
         """Publish `metrics` if a second has passed since the last ones."""
-        now = time.monotonic()
-        if now - self._last_metrics >= METRICS_EVERY_S:
-            self.publish_metrics(tick, now, **figures)
+        if self.metrics_due():
+            self.publish_metrics(tick, **figures)
+
+    def metrics_due(self) -> bool:
+        """A second has passed since the last metrics (a loop with costly figures computes them only then)."""
+        return time.monotonic() - self._last_metrics >= METRICS_EVERY_S
 
     def publish_metrics(self, tick: int, now: float | None = None, **figures: float) -> None:
         now = time.monotonic() if now is None else now

@@ -43,12 +43,17 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
 
         bus.serve(keys.qsw_table(run_id), "table", whole_table)
 
-        def member_table(key: str) -> dict | None:
+        def member_table(query_key: str) -> tuple[str, dict] | None:
             """A restarted agent gets back the rows it published after its last checkpoint."""
-            agent = keys.parse(key).node_id
+            try:
+                agent = keys.parse(query_key).node_id  # a wildcard query names no one: no reply
+            except keys.BadKey:
+                return None
             with swarm.lock:
                 table = swarm.table_of(agent)
-                return None if table is None else {"tick": state["tick"], "owner": agent, "q": table.copy()}
+                if table is None:
+                    return None
+                return keys.qsw_member(run_id, agent), {"tick": state["tick"], "owner": agent, "q": table.copy()}
 
         bus.serve_each(keys.qsw_member_all(run_id), "table", member_table)
         world_starts = WorldStarts(bus)  # a restarted world replays ticks from its snapshot: count them again
@@ -142,8 +147,10 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             ticks += 1
             if checkpoint_every and ticks % checkpoint_every == 0:
                 save("periodic")
-            node.tick_done(t + 1, members=len(message["agents"]), rows=int(changed.size), view_tick=t,
-                           view_crc=table_digest(swarm.view), rows_filled=int((swarm.view != 0).any(axis=1).sum()))
+            if node.metrics_due():  # a digest and a row count are not worth taking every tick
+                node.publish_metrics(t + 1, members=len(message["agents"]), rows=int(changed.size), view_tick=t,
+                                     view_crc=table_digest(swarm.view),
+                                     rows_filled=int((swarm.view != 0).any(axis=1).sum()))
         save("exit")
     finally:
         node.finish({"ticks": ticks, "members": list(swarm.ids)})

@@ -91,7 +91,10 @@ class Children:
                 proc.wait(timeout=max(0.05, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 proc.kill()
-                proc.wait(timeout=2.0)
+                try:
+                    proc.wait(timeout=2.0)
+                except subprocess.TimeoutExpired:  # a loaded machine may reap it later: kill_all() waits again
+                    log.warning("%s not reaped 2 s after SIGKILL", proc.args[3] if len(proc.args) > 3 else proc.pid)
 
     def kill_all(self) -> None:
         """Last resort on every exit path: the whole group, then reap."""

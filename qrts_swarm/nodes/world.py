@@ -123,8 +123,9 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
                 record.observe(tick, idx, obs.inside[idx], obs.nearby[idx])
                 obs = world.step(last_actions)
                 tick += 1
-                node.tick_done(tick, episode=episode, members=len(lockstep), mcr=record.recent_mcr(),
-                               late_ticks=record.late_ticks, deadline_misses=record.deadline_misses)
+                if node.metrics_due():  # recent_mcr() then averages the rewards since the last metrics
+                    node.publish_metrics(tick, episode=episode, members=len(lockstep), mcr=record.recent_mcr(),
+                                         late_ticks=record.late_ticks, deadline_misses=record.deadline_misses)
             if node.stop.is_set():
                 break
         record.finish(tick)

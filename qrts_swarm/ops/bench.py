@@ -248,8 +248,9 @@ def bus_run(agents: int, aggregation: str, iterations: int, seed: int = 0) -> tu
             for name, kb in _children_hwm(proc.pid).items():
                 peaks[name] = max(kb, peaks.get(name, 0))
             time.sleep(MEMORY_POLL_S)
-        if proc.returncode != 0:
-            raise RuntimeError(f"bus run failed ({proc.returncode}): {proc.stderr.read().decode()[-1000:]}")
+        if proc.returncode != 0:  # the run directory goes with the temporary folder: keep the logs' tails
+            logs = "".join(f"\n{log.name}: {log.read_text(errors='replace')[-300:]}" for log in (out / "logs").glob("*.log"))
+            raise RuntimeError(f"bus run failed ({proc.returncode}): {proc.stderr.read().decode()[-1000:]}{logs}")
         return json.loads((out / "summary.json").read_text()), peaks
 
 
