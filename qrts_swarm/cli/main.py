@@ -300,19 +300,21 @@ def ctl_spawn(run, node_id, role, session_options) -> None:
     click.echo(f"spawned {result['role']} {result['id']} (pid {result['pid']})")
 
 
-def _signal_command(op: str, what: str) -> None:
-    @ctl.command(op, help=f"{what} one node by id.", short_help=what)
+def _signal_command(group: click.Group, open_ops, op: str, what: str) -> None:
+    """`<group> kill|stop|cont NODE_ID`: a real signal, sent by the run's launcher."""
+    @group.command(op, help=f"{what} one node by id (through the launcher).", short_help=what)
     @click.argument("node_id")
     @_sub_run_option
     def command(node_id, run, session_options) -> None:
         _checked_id(node_id, "node id")
-        with _control(run, session_options) as control:
-            result = _ops_call(lambda: getattr(control, op)(node_id))
+        with open_ops(run, session_options) as ops:
+            result = _ops_call(lambda: getattr(ops, op)(node_id))
         click.echo(f"{result['signal']} sent to {result['id']} (pid {result['pid']})")
 
 
-for _op, _what in (("kill", "SIGKILL (kill -9)"), ("stop", "SIGSTOP (hang)"), ("cont", "SIGCONT (resume)")):
-    _signal_command(_op, _what)
+SIGNALS = (("kill", "SIGKILL (kill -9)"), ("stop", "SIGSTOP (hang)"), ("cont", "SIGCONT (resume)"))
+for _op, _what in SIGNALS:
+    _signal_command(ctl, _control, _op, _what)
 
 
 @cli.command()
@@ -414,19 +416,8 @@ def heal(run, session_options) -> None:
     _print_fault_replies("heal", replies)
 
 
-def _fault_signal_command(op: str, what: str) -> None:
-    @fault.command(op, help=f"{what} one node by id (through the launcher).", short_help=what)
-    @click.argument("node_id")
-    @_sub_run_option
-    def command(node_id, run, session_options) -> None:
-        _checked_id(node_id, "node id")
-        with _faults(run, session_options) as faults:
-            result = _ops_call(lambda: getattr(faults, op)(node_id))
-        click.echo(f"{result['signal']} sent to {result['id']} (pid {result['pid']})")
-
-
-for _op, _what in (("kill", "SIGKILL"), ("stop", "SIGSTOP"), ("cont", "SIGCONT")):
-    _fault_signal_command(_op, _what)
+for _op, _what in SIGNALS:
+    _signal_command(fault, _faults, _op, _what)
 
 
 @fault.command()
