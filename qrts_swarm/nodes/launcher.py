@@ -152,6 +152,7 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
             "world": lambda _: ["world", *common, *timing]})
         bus.declare_token()
         started = False
+        last_mcr = None
         with _progress(progress, cfg.episodes * cfg.iterations) as report:
             while not supervisor.world_done() and not interrupted["flag"]:
                 item = world_metrics.get(0.05)
@@ -162,7 +163,11 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
                 if item is not None:
                     supervisor.tick = item[1]["tick"]
                 if item is not None and report is not None and item[1].get("mcr") is not None:
-                    report(item[1]["tick"], item[1]["mcr"])
+                    last_mcr = item[1]["mcr"]
+                    report(item[1]["tick"], last_mcr)
+            world = children.procs.get("world")
+            if report is not None and last_mcr is not None and world is not None and world.poll() == 0:
+                report(cfg.episodes * cfg.iterations, last_mcr)  # metrics come once a second: show the end
         if interrupted["flag"]:
             children.stop(["world"])  # the world writes its record on SIGTERM
         tables = _collect_tables(bus, cfg)
