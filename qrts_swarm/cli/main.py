@@ -516,8 +516,14 @@ _register_experiments()
               help="Markdown page to write; its figures go to figures/ beside it.")
 def experiment_report(results_file, out) -> None:
     """Write the results page (and redraw its figures) from a results.json."""
-    from qrts_swarm.ops.experiments import RESULTS_SCHEMA
     from qrts_swarm.ops.report import write_report
+
+    click.echo(f"wrote {write_report(_load_results(results_file), Path(out))}")
+
+
+def _load_results(results_file: str) -> dict[str, Any]:
+    """A results.json of `qrts-swarm experiment`, or one line naming what is wrong with the file."""
+    from qrts_swarm.ops.experiments import RESULTS_SCHEMA
 
     try:
         results = json.loads(Path(results_file).read_text())
@@ -527,7 +533,7 @@ def experiment_report(results_file, out) -> None:
         fail(f"--results {results_file}: not valid JSON ({exc})")
     if not isinstance(results, dict) or results.get("schema") != RESULTS_SCHEMA:
         fail(f"--results {results_file}: not a results.json of `qrts-swarm experiment` (schema {RESULTS_SCHEMA})")
-    click.echo(f"wrote {write_report(results, Path(out))}")
+    return results
 
 
 @cli.command()
@@ -582,18 +588,7 @@ def render(run_dir, out, gif, results_file) -> None:
     """Pictures of a run: trajectories (PNG, GIF), MCR and SRP."""
     from qrts_swarm.ops.render import RenderError, render_run
 
-    results = None
-    if results_file:
-        from qrts_swarm.ops.experiments import RESULTS_SCHEMA
-
-        try:
-            results = json.loads(Path(results_file).read_text())
-        except FileNotFoundError:
-            fail(f"--results {results_file}: no such file")
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            fail(f"--results {results_file}: not valid JSON ({exc})")
-        if not isinstance(results, dict) or results.get("schema") != RESULTS_SCHEMA:
-            fail(f"--results {results_file}: not a results.json of `qrts-swarm experiment` (schema {RESULTS_SCHEMA})")
+    results = _load_results(results_file) if results_file else None
     out_path = Path(out)
     if out_path.suffix.lower() != ".png":
         fail(f"--out {out}: name a .png file")
