@@ -59,9 +59,8 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
         world_starts = WorldStarts(bus)  # a restarted world replays ticks from its snapshot: count them again
         membership = Membership(bus, on_change=world_starts)
         starts_seen = world_starts.count
-        rebuilt = _rebuild(bus, swarm, out, membership)
-        if rebuilt:
-            log.info("coordinator: rebuilt Q_sw from %s", rebuilt)
+        restored = _from_checkpoint(bus, swarm, out)
+        first_tick = True
         bus.declare_token()
 
         def from_member(rows: dict) -> bool:
@@ -105,6 +104,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             if message["tick"] <= current:
                 continue
             t = current = message["tick"]
+            ask = list(message["agents"]) if first_tick else [a for a in message["agents"] if a not in swarm.index]
             for agent in message["agents"]:
                 swarm.add(agent)
             waiting = set(message["agents"])
@@ -117,6 +117,13 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
                 else:
                     keep.append(rows)
             stash = keep
+            if t > 0 and ask:  # after the stashed rows: a member's own table is newer than any row of it
+                answered = _adopt(bus, swarm, ask)  # mid-run: a (re)started coordinator or a late member
+                if first_tick:
+                    restored["query"] = answered
+            if first_tick and restored:
+                log.info("coordinator: rebuilt Q_sw from %s", restored)
+            first_tick = False
             deadline = time.monotonic() + deadline_s
             while waiting and not node.stop.is_set():
                 item = box.get(POLL_S)
@@ -157,11 +164,12 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
     return ticks
 
 
-def _rebuild(bus: Bus, swarm: MemberTables, out: Path | None, membership: Membership) -> dict[str, list[str]]:
-    """Member tables from coordinator.npz (this run's) and then from every live member's table query."""
+def _from_checkpoint(bus: Bus, swarm: MemberTables, out: Path | None) -> dict[str, list[str]] | None:
+    """Member tables from coordinator.npz (this run's; else, logged, the previous one). Returns the sources
+    found so far, to which the first tick adds the live members' own tables (`_adopt`)."""
     sources: dict[str, list[str]] = {}
     if out is not None and ((out / "coordinator.npz").exists() or rundir.previous_path(out / "coordinator.npz").exists()):
-        try:  # the current checkpoint, else (logged) the previous one
+        try:
             _, meta, tables, _ = rundir.load_checkpoint(out / "coordinator.npz")
             if meta.get("run_id") == bus.run_id and tables is not None:
                 for member, table in zip(meta.get("members", []), tables):
@@ -169,9 +177,19 @@ def _rebuild(bus: Bus, swarm: MemberTables, out: Path | None, membership: Member
                 sources["checkpoint"] = list(meta.get("members", []))
         except rundir.CheckpointError as exc:
             log.warning("coordinator: %s; rebuilding from the members' tables only", exc)
-    if membership.ids("agent"):
-        queried = [(m["owner"], m["q"]) for _, m in bus.get(keys.q_table_all(bus.run_id), "table", timeout=2.0)]
-        for member, table in queried:
-            swarm.set_table(member, table)
-        sources["query"] = sorted(member for member, _ in queried)
     return sources
+
+
+def _adopt(bus: Bus, swarm: MemberTables, agents: list[str]) -> list[str]:
+    """Take the whole tables of `agents` (the members a tick lists that this process holds no current table
+    of) from their `q_table` queryables; returns who answered. Asked at a tick, not at start-up: the
+    tick names the members for certain, where a fresh liveliness view may still be empty."""
+    if not agents:
+        return []
+    wanted = set(agents)
+    answered = []
+    for _, m in bus.get(keys.q_table_all(bus.run_id), "table", timeout=2.0):
+        if m["owner"] in wanted:
+            swarm.set_table(m["owner"], m["q"])
+            answered.append(m["owner"])
+    return sorted(answered)
