@@ -103,9 +103,14 @@ def _distance_gradient(offsets: np.ndarray, input_maps: np.ndarray | None) -> np
     return np.einsum("pk,pkl->pl", gradient, input_maps)
 
 
+def _squared_norms(offsets: np.ndarray) -> np.ndarray:
+    """|e|^2 of each column of offsets (2, P), (P,) (by hand: einsum costs ~5 us on arrays this small)."""
+    return offsets[0] * offsets[0] + offsets[1] * offsets[1]
+
+
 def _barrier_bound(offsets: np.ndarray, barrier_gain: float, safety_radius: float) -> np.ndarray:
     """gain * h^3 with h = |e|^2 - R^2 for offsets e (2, P): the allowed rate of approach, (P,)."""
-    h = np.einsum("kp,kp->p", offsets, offsets) - safety_radius**2
+    h = _squared_norms(offsets) - safety_radius**2
     return barrier_gain * h**3
 
 
@@ -117,10 +122,23 @@ def _pair_rows(points: np.ndarray, input_maps: np.ndarray | None, barrier_gain: 
     """
     first, second = _pairs(points.shape[1])
     offsets = points[:, first] - points[:, second]
-    maps_first = None if input_maps is None else input_maps[first]
-    maps_second = None if input_maps is None else input_maps[second]
-    coefficients = np.hstack((-_distance_gradient(offsets, maps_first), _distance_gradient(offsets, maps_second)))
+    if input_maps is None:
+        gradient = 2.0 * offsets.T
+        coefficients = np.hstack((-gradient, gradient))
+    else:  # [-2 e^T G_i, 2 e^T G_j]: both robots of every pair in one gather; e^T G summed by hand
+        maps = input_maps[_pair_robots(points.shape[1])]  # (P, 2, 2, 2); einsum costs ~10x on arrays this small
+        coefficients = (2.0 * offsets[0])[:, None, None] * maps[:, :, 0] + (2.0 * offsets[1])[:, None, None] * maps[:, :, 1]
+        coefficients[:, 0] *= -1.0
+        coefficients = coefficients.reshape(-1, 4)
     return coefficients, _barrier_bound(offsets, barrier_gain, safety_radius)
+
+
+@functools.lru_cache(maxsize=64)
+def _pair_robots(n: int) -> np.ndarray:
+    """(P, 2) [i, j] of every pair i < j of n robots (_pairs, stacked for one gather)."""
+    robots = np.stack(_pairs(n), axis=1)
+    robots.setflags(write=False)
+    return robots
 
 
 def _boundary_rows(gaps: np.ndarray, input_maps: np.ndarray | None,
@@ -133,8 +151,8 @@ def _boundary_rows(gaps: np.ndarray, input_maps: np.ndarray | None,
     """
     if input_maps is None:
         coefficients = np.broadcast_to(_BOUNDARY_DIRECTIONS, (gaps.shape[0], 4, 2))
-    else:
-        coefficients = np.einsum("dk,nkl->ndl", _BOUNDARY_DIRECTIONS, input_maps)
+    else:  # dir^T G for dir = +-e_y, +-e_x: G's rows, signed (a gather, not a product with zeros)
+        coefficients = input_maps[:, _GAP_AXES] * _BOUNDARY_SIGNS
     return coefficients, 0.4 * barrier_gain * gaps**3
 
 
@@ -148,6 +166,7 @@ def _shrunk_sides(boundary_points, safety_radius: float) -> np.ndarray:
 # +y, -y, +x, -x sides: the coordinate each gap reads and its sign (gap = side - y, side + y, ...)
 _GAP_AXES = np.array([1, 1, 0, 0])
 _GAP_SIGNS = np.array([-1.0, 1.0, -1.0, 1.0])
+_BOUNDARY_SIGNS = -_GAP_SIGNS[:, None]  # row +y of a robot is +(G's row y), row -y is -(G's row y), ...
 
 
 def _boundary_gaps(points: np.ndarray, sides: np.ndarray) -> np.ndarray:
@@ -325,31 +344,30 @@ class _SafetyQP:
         self.stats.calls += 1
         n_robots = u_hat.shape[1]
         u_flat = u_hat.T.ravel()  # [u_1x, u_1y, u_2x, ...]: robot k owns entries 2k, 2k+1
-        # a lone robot has no pair rows: empty blocks add nothing to the problem
-        blocks = [(c, b) for c, b in zip(collision_coefficients, collision_bounds) if len(b)]
-        coefficients = [c.reshape(len(b), -1) for c, b in blocks]
-        bounds = [b for _, b in blocks]
-        # unit-norm collision rows: same feasible set; tolerance and slack in units of u
-        for index, (c, b) in enumerate(zip(coefficients, bounds)):
-            norms = np.linalg.norm(c, axis=1)
-            scale = np.where(norms > 1e-12, 1.0 / np.maximum(norms, 1e-12), 1.0)
-            coefficients[index], bounds[index] = c * scale[:, None], b * scale
+        coefficients, bounds = [], []
+        for c, b in zip(collision_coefficients, collision_bounds):
+            if len(b):  # a lone robot has no pair rows: empty blocks add nothing to the problem
+                c = c.reshape(len(b), -1)
+                # unit-norm collision rows: same feasible set; tolerance and slack in units of u
+                norms = np.sqrt(np.add.reduce(c * c, axis=1))  # np.linalg.norm(c, axis=1), without its checks
+                scale = np.where(norms > 1e-12, 1.0 / np.maximum(norms, 1e-12), 1.0)
+                coefficients.append((c * scale[:, None]).ravel()), bounds.append(b * scale)
         if boundary_coefficients is not None:
-            coefficients.append(np.reshape(boundary_coefficients, (-1, 2)))
-            bounds.append(np.ravel(boundary_bounds))
+            coefficients.append(np.ravel(boundary_coefficients)), bounds.append(np.ravel(boundary_bounds))
         problem = self._problems.get((n_robots, n_obstacles))
         if problem is None:
             rows_per_robot = 0 if boundary_coefficients is None else 4
             problem = _FixedProblem(n_robots, n_obstacles, rows_per_robot, self.box_limit, self.cost_block)
             self._problems[(n_robots, n_obstacles)] = problem
-        row_data = np.concatenate([c.ravel() for c in coefficients] + [problem.box_data])
+        coefficients.append(problem.box_data)
+        row_data = np.concatenate(coefficients)
         upper = np.concatenate(bounds)
-        if not (np.isfinite(row_data).all() and np.isfinite(upper).all() and np.isfinite(u_flat).all()):
+        if not np.isfinite(row_data.sum() + upper.sum() + u_flat.sum()):  # a nan or inf anywhere makes the sum one (our rows are < 1e7)
             self.stats.failed += 1
             return np.zeros_like(u_hat, dtype=float), "failed"
 
         # Exactness shortcut: if u_hat satisfies every row, the zero-cost point u_hat is the optimum.
-        box_ok = self.box_limit is None or (np.abs(u_flat) <= self.box_limit).all()
+        box_ok = self.box_limit is None or np.abs(u_flat).max() <= self.box_limit
         if box_ok and (problem.row_values(row_data, u_flat) <= upper).all():
             self.stats.skipped_feasible += 1
             return np.array(u_hat, dtype=float), "skipped"
@@ -485,7 +503,7 @@ def _differential_drive_certificate(disturbance, wheel_vel_limit, base_length, w
             return True
         first, second = _pairs(points.shape[1])
         offsets = points[:, first] - points[:, second]
-        distance2 = np.einsum("kp,kp->p", offsets, offsets)
+        distance2 = _squared_norms(offsets)
         return not (pair_reach * np.sqrt(distance2) <= barrier_gain * (distance2 - safety_radius**2)**3).all()
 
     def with_worst_disturbance(coefficients, bounds):
@@ -498,12 +516,7 @@ def _differential_drive_certificate(disturbance, wheel_vel_limit, base_length, w
         screening=False builds and checks every row even when none can bind (the reference for tests)."""
         n_robots = dxu.shape[1]
         cos_h, sin_h = np.cos(x[2]), np.sin(x[2])
-        points = x[:2] + l * np.vstack((cos_h, sin_h))
-        # G_k = M_k D maps robot k's wheel speeds to its projected point's velocity
-        rotations = np.empty((n_robots, 2, 2))
-        rotations[:, 0, 0], rotations[:, 0, 1] = cos_h, -l * sin_h
-        rotations[:, 1, 0], rotations[:, 1, 1] = sin_h, l * cos_h
-        input_maps = rotations @ wheels_to_unicycle
+        points = x[:2] + l * np.array((cos_h, sin_h))
         wheels_hat = unicycle_to_wheels @ dxu
         n_obstacles = obstacles.shape[1] if obstacles.size else 0
         gaps = None if sides is None else _boundary_gaps(points, sides)
@@ -511,6 +524,11 @@ def _differential_drive_certificate(disturbance, wheel_vel_limit, base_length, w
                 and not may_bind(points, gaps)):
             qp.count_screened()
             return np.array(dxu, dtype=float)
+        # G_k = M_k D maps robot k's wheel speeds to its projected point's velocity
+        rotations = np.empty((n_robots, 2, 2))
+        rotations[:, 0, 0], rotations[:, 0, 1] = cos_h, -l * sin_h
+        rotations[:, 1, 0], rotations[:, 1, 1] = sin_h, l * cos_h
+        input_maps = rotations @ wheels_to_unicycle
         coefficients, bounds = [], []
         c, b = with_worst_disturbance(*_pair_rows(points, input_maps, barrier_gain, safety_radius))
         coefficients.append(c), bounds.append(b)
@@ -526,7 +544,7 @@ def _differential_drive_certificate(disturbance, wheel_vel_limit, base_length, w
             return np.array(dxu, dtype=float)  # exactly the nominal command, no round trip through D
         # the solver may end 1e-9 over an active wheel limit; keep the round trip through (v, w) and
         # the world's per-wheel check (strict >) under it
-        return wheels_to_unicycle @ np.clip(wheels, -wheel_inside_limit, wheel_inside_limit)
+        return wheels_to_unicycle @ np.minimum(np.maximum(wheels, -wheel_inside_limit), wheel_inside_limit)
 
     robust_barriers.stats = qp.stats
     return robust_barriers
