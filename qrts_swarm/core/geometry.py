@@ -38,38 +38,54 @@ def ray_distances(origins: np.ndarray, angles: np.ndarray, segments: np.ndarray,
         endpoints = ray_endpoints(segments)
     count = endpoints.shape[1] // 2
     # relative endpoints (N, 2, 2S): [y - oy; x - ox]
-    relative = endpoints[None] - origins[1::-1, :, None].transpose(1, 0, 2)
+    relative = endpoints - origins[1::-1, :, None].transpose(1, 0, 2)
     # ray direction as [cos a, -sin a] (cos(a + pi/2) = -sin a), so that one batched matmul gives
     # side = d x (endpoint - o), the signed distance of every endpoint from every ray's line
     direction = np.cos(angles[..., None] + _QUARTER_TURN)  # (N, K, 2)
     side = direction @ relative  # (N, K, 2S)
     side_start, side_end = side[..., :count], side[..., count:]
-    ry, rx = relative[:, 0], relative[:, 1]
-    # o + s d = p + t e: s = ((p - o) x (q - o)) / (d x e), and d x e = side_end - side_start
-    area = rx[:, :count] * ry[:, count:] - ry[:, :count] * rx[:, count:]  # (N, S)
+    # o + s d = p + t e: s = ((p - o) x (q - o)) / (d x e), and d x e = side_end - side_start;
+    # one multiply of the starts [ry; rx] by the ends [rx; ry] gives both products of the cross
+    products = relative[:, :, :count] * relative[:, ::-1, count:]  # (N, 2, S)
+    area = products[:, 1] - products[:, 0]  # rx_start * ry_end - ry_start * rx_end, (N, S)
     with np.errstate(divide="ignore", invalid="ignore"):
         s = area[:, None, :] / (side_end - side_start)  # parallel: inf or nan, rejected below
-    hit = (side_start * side_end <= 0.0) & (s >= 0.0)  # endpoints on opposite sides, ahead of o
-    return np.min(s, axis=-1, where=hit, initial=np.inf)
+    hit = side_start * side_end <= 0.0  # endpoints on opposite sides ...
+    hit &= s >= 0.0  # ... and ahead of o (nan fails)
+    return np.minimum.reduce(s, axis=-1, where=hit, initial=np.inf)
 
 
 _QUARTER_TURN = np.array([0.0, np.pi / 2])
 
 
-def points_in_polygon(points: np.ndarray, edges: np.ndarray) -> np.ndarray:
+def crossing_edges(edges: np.ndarray) -> np.ndarray:
+    """(4, S) layout of edges (S, 4) for points_in_polygon: rows x1, y1, y2 and dx / dy (0 if dy = 0)."""
+    x1, y1, x2, y2 = np.asarray(edges, dtype=float).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        slope = (x2 - x1) / (y2 - y1)
+    slope[y1 == y2] = 0.0  # horizontal edges never straddle; a finite slope keeps inf/nan out of the test
+    layout = np.ascontiguousarray(np.vstack([x1, y1, y2, slope]))
+    layout.setflags(write=False)
+    return layout
+
+
+def points_in_polygon(points: np.ndarray, edges: np.ndarray, crossing: np.ndarray | None = None) -> np.ndarray:
     """Even-odd rule: (N,) bool, True where points (2, N) are inside the closed loops `edges` (S, 4).
 
     `edges` may hold several loops (polyline_segments of each, stacked): a ring's two borders
     together give "inside outer and outside inner" in one pass. A horizontal ray to +x crosses an
     edge when the edge straddles the point's y (half-open, so a vertex on the ray counts once) and
-    the crossing lies to the right of the point.
+    the crossing lies to the right of the point. crossing: crossing_edges(edges), precomputed by
+    the caller to save its cost (Track caches it).
     """
+    if crossing is None:
+        crossing = crossing_edges(edges)
+    x1, y1, y2, slope = crossing
     x, y = points[0][:, None], points[1][:, None]  # (N, 1)
-    x1, y1, x2, y2 = edges.T
-    straddles = (y1 > y) != (y2 > y)  # (N, S)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x_cross = x1 + (y - y1) * ((x2 - x1) / (y2 - y1))  # horizontal edges never straddle
-    return (np.count_nonzero(straddles & (x < x_cross), axis=1) & 1).astype(bool)
+    crosses = (y1 > y) != (y2 > y)  # (N, S): the edge straddles the point's y ...
+    crosses &= x < x1 + (y - y1) * slope  # ... and the crossing lies right of the point
+    # an odd number of crossings; xor over the 0/1 bytes vectorises, logical_xor over bools does not
+    return np.bitwise_xor.reduce(crosses.view(np.uint8), axis=1).view(bool)
 
 
 def point_segment_distances(points: np.ndarray, segments: np.ndarray) -> np.ndarray:

@@ -65,48 +65,51 @@ def classify_pose(distances: np.ndarray, inside: np.ndarray, sensors_cfg: Sensor
     left, front, right, back = d[:, FRONT_LEFT], d[:, FRONT], d[:, FRONT_RIGHT], d[:, BACK]
     seen = np.isfinite(d)
     track_left = left <= right  # inf compares as farthest; a tie (both inf) counts as left
-    front_nearest = front <= np.minimum(left, right)
+    nearer_side = np.minimum(left, right)
+    front_nearest = front <= nearer_side
     centred = s[:, FRONT_LEFT] == s[:, FRONT_RIGHT]
     front_close = s[:, FRONT] <= 2
     heading_at_border = (s[:, FRONT] == 1) | (front_close & front_nearest)
 
     every_seen = seen.all(axis=1)
-    inside_case = _first_match([
-        (heading_at_border, 5),
-        (centred & ~front_close, 1),
-        (centred, 2),
-        (left < right, 3),
-    ], default=4)
-    outside_case = _first_match([
+    case = _first_match([
         (~seen.any(axis=1), 11),
-        (every_seen & (back < np.minimum(front, np.minimum(left, right))), 12),
+        (every_seen & (back < np.minimum(front, nearer_side)), 12),
         (every_seen, 13),
         (seen[:, BACK] & track_left, 6),
         (seen[:, BACK], 7),
         (seen[:, FRONT] & track_left, 9),
         (seen[:, FRONT], 10),
     ], default=8)
-    return np.where(inside, inside_case, outside_case).astype(np.int8)
+    inside_case = _first_match([
+        (heading_at_border, 5),
+        (centred & ~front_close, 1),
+        (centred, 2),
+        (left < right, 3),
+    ], default=4)
+    np.copyto(case, inside_case, where=inside)
+    return case
 
 
 def _first_match(rules: list[tuple[np.ndarray, int]], default: int) -> np.ndarray:
     """The case of the first rule whose condition (A,) holds (np.select, without its overhead)."""
-    case = np.full(rules[0][0].shape, default, dtype=np.int8)
-    for condition, value in reversed(rules):
-        case = np.where(condition, np.int8(value), case)
+    case = np.empty(rules[0][0].shape, dtype=np.int8)
+    case.fill(default)  # np.full without its Python-level overhead
+    for condition, value in reversed(rules):  # the first rule writes last, so it wins
+        case[condition] = value
     return case
 
 
 @functools.lru_cache(maxsize=32)
-def _case_table(cfg: RewardConfig) -> tuple[np.ndarray, np.ndarray]:
-    """(14,) constant part (general + case value) and (14,) border-distance gain, indexed by case."""
-    constant, gain = np.zeros(N_CASES + 1), np.zeros(N_CASES + 1)
+def _case_table(cfg: RewardConfig) -> np.ndarray:
+    """(2, 14): row 0 the constant part (general + case value), row 1 the border-distance gain, by case."""
+    table = np.zeros((2, N_CASES + 1))
+    constant, gain = table
     for case, (is_inside, field, sign) in CASES.items():
         constant[case] = (cfg.inside if is_inside else cfg.outside) + getattr(cfg, field)
         gain[case] = sign * (cfg.inside_distance_gain if sign > 0 else cfg.outside_distance_gain)
-    constant.setflags(write=False)
-    gain.setflags(write=False)
-    return constant, gain
+    table.setflags(write=False)
+    return table
 
 
 def reward(distances: np.ndarray, inside: np.ndarray, cfg: RewardConfig,
@@ -114,12 +117,13 @@ def reward(distances: np.ndarray, inside: np.ndarray, cfg: RewardConfig,
     """Rewards (A,) float64 and pose cases (A,) int8 for readings (A, 4) and inside (A,).
 
     r = general + case value + gain * min(border_distance, distance_cap), border_distance the
-    smallest finite reading (inf when none, which only case 11 has, and it has no distance term).
+    smallest reading (every reading inf only in case 11, which has no distance term: capped, it adds 0).
     """
+    distances = np.asarray(distances, dtype=np.float64)
     cases = classify_pose(distances, inside, sensors_cfg)
-    constant, gain = _case_table(cfg)
-    border_distance = np.minimum(np.min(distances, axis=1), cfg.distance_cap)
-    return constant[cases] + gain[cases] * border_distance, cases
+    constant, gain = _case_table(cfg)[:, cases]  # one gather for both rows
+    border_distance = np.minimum(distances.min(axis=1), cfg.distance_cap)
+    return constant + gain * border_distance, cases
 
 
 def reward_bound(cfg: RewardConfig) -> float:

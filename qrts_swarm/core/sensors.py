@@ -34,7 +34,7 @@ def read_sensors(poses: np.ndarray, track: Track, sensors: SensorConfig,
     """
     angles = poses[2][:, None] + _mounting_radians(sensors.angles_deg)  # (N, 4)
     distances = geometry.ray_distances(poses, angles, track.segments, track.ray_endpoints)
-    distances[distances > sensors.max_range] = np.inf
+    np.putmask(distances, distances > sensors.max_range, np.inf)
     if sensors.noise_std > 0 or sensors.dropout > 0:
         if rng is None:
             raise ValueError("read_sensors: sensor noise or dropout is on but no rng was given; "
@@ -49,4 +49,5 @@ def read_sensors(poses: np.ndarray, track: Track, sensors: SensorConfig,
 
 def sensor_states(distances: np.ndarray, sensors: SensorConfig) -> np.ndarray:
     """Table 1, (N, 4) int8: d <= near -> 1; near < d <= mid -> 2; d > mid or inf -> 3."""
-    return (3 - (distances <= sensors.mid) - (distances <= sensors.near)).astype(np.int8)
+    # bool viewed as int8 (0/1): the arithmetic stays in int8, no int64 temporaries and cast back
+    return 3 - (distances <= sensors.mid).view(np.int8) - (distances <= sensors.near).view(np.int8)

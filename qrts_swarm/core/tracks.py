@@ -43,7 +43,8 @@ class Track:
 
     inner (K, 2), outer (M, 2): vertices in metres, the first point not repeated.
     segments (K + M, 4): both borders as [x1, y1, x2, y2] rows (inner first), computed once;
-    ray_endpoints: geometry.ray_endpoints(segments), the layout read_sensors casts rays against.
+    ray_endpoints: geometry.ray_endpoints(segments), the layout read_sensors casts rays against;
+    crossing_edges: geometry.crossing_edges(segments), the layout contains tests points against.
     """
 
     name: str
@@ -51,6 +52,7 @@ class Track:
     outer: np.ndarray
     segments: np.ndarray = field(init=False, repr=False)
     ray_endpoints: np.ndarray = field(init=False, repr=False)
+    crossing_edges: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         for side in ("inner", "outer"):
@@ -60,11 +62,12 @@ class Track:
         segments.setflags(write=False)
         object.__setattr__(self, "segments", segments)
         object.__setattr__(self, "ray_endpoints", geometry.ray_endpoints(segments))
+        object.__setattr__(self, "crossing_edges", geometry.crossing_edges(segments))
 
     def contains(self, xy: np.ndarray) -> np.ndarray:
         """(N,) bool: points xy (2, N) inside the outer border and outside the inner one."""
         xy = np.asarray(xy, dtype=float)
-        return geometry.points_in_polygon(xy, self.segments)  # even-odd over both borders
+        return geometry.points_in_polygon(xy, self.segments, self.crossing_edges)  # even-odd over both borders
 
     def border_distance(self, xy: np.ndarray) -> np.ndarray:
         """(N,) m from points xy (2, N) to the nearest point of either border."""
