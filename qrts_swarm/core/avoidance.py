@@ -26,9 +26,9 @@ from qrts_swarm.core.controllers import create_si_position_controller, create_si
 def nearby_robots(poses: np.ndarray, distance: float = 0.3) -> np.ndarray:
     """(N,) bool: True where another robot's centre is closer than `distance` m. poses (3, N) or (2, N)."""
     offsets = poses[:2, :, None] - poses[:2, None, :]  # (2, N, N)
-    centre_distances = np.hypot(offsets[0], offsets[1])
-    np.fill_diagonal(centre_distances, np.inf)  # a robot is not near itself
-    return np.any(centre_distances < distance, axis=1)
+    close = np.hypot(offsets[0], offsets[1]) < distance
+    close.ravel()[::close.shape[0] + 1] = False  # the diagonal: a robot is not near itself
+    return np.logical_or.reduce(close, axis=1)
 
 
 class CollisionAvoidance:
@@ -54,9 +54,11 @@ class CollisionAvoidance:
         """poses (3, N), nominal (2, N) [v m/s; w rad/s], nearby (N,) bool -> safe velocities (2, N)."""
         velocities = np.array(nominal, dtype=float)
         nearby = np.asarray(nearby, dtype=bool)
-        if np.any(nearby):
+        if nearby.any():
             pose = poses[:, nearby]
-            heading = np.vstack((np.cos(pose[2]), np.sin(pose[2])))
+            heading = np.empty((2, pose.shape[1]))
+            np.cos(pose[2], out=heading[0])
+            np.sin(pose[2], out=heading[1])
             goals = pose[:2] + self.config.goal_distance * heading  # Algorithm 1: ahead along the heading
             dxi = self.position_controller(pose[:2], goals)
             velocities[:, nearby] = self.si_to_uni_dynamics(dxi, pose)

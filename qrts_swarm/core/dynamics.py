@@ -52,15 +52,29 @@ def clip_wheel_speeds(velocities: np.ndarray, robot: RobotConfig) -> tuple[np.nd
     """
     r, l, limit = robot.wheel_radius, robot.base_length, robot.max_wheel_speed
     v, w = velocities[0], velocities[1]
-    # rps _uni_to_diff, same operation order so the flags agree with rps bit for bit
-    phi_left = 1 / (2 * r) * (2 * v - l * w)
-    phi_right = 1 / (2 * r) * (2 * v + l * w)
-    violation = (np.abs(phi_left) > limit) | (np.abs(phi_right) > limit)
-    phi_left = np.clip(phi_left, -limit, limit)
-    phi_right = np.clip(phi_right, -limit, limit)
-    # rps _diff_to_uni
-    clipped = np.vstack((r / 2 * (phi_left + phi_right), r / l * (phi_right - phi_left)))
+    # rps _uni_to_diff, same operation order so the flags agree with rps bit for bit, both wheels in
+    # one (2, N) array: row 0 left 2v - lw, row 1 right 2v + lw (x - (-y) is exactly x + y)
+    phi = 2 * v - _LEFT_RIGHT * (l * w)
+    phi *= 1 / (2 * r)
+    magnitude = np.abs(phi)
+    violation = np.fmax(magnitude[0], magnitude[1]) > limit  # either wheel over (fmax: a NaN wheel is not)
+    np.minimum(np.maximum(phi, -limit, out=phi), limit, out=phi)  # np.clip, without its wrapper
+    # rps _diff_to_uni: row 0 r/2 (left + right), row 1 r/l (right - left)
+    clipped = phi + _LEFT_RIGHT * phi[::-1]
+    clipped *= _diff_to_uni_scale(r, l)
     return clipped, violation
+
+
+_LEFT_RIGHT = np.array([[1.0], [-1.0]])  # (2, 1) signs of the left and right wheel rows
+_LEFT_RIGHT.setflags(write=False)
+
+
+@functools.lru_cache(maxsize=64)
+def _diff_to_uni_scale(r: float, l: float) -> np.ndarray:
+    """(2, 1) column [r / 2; r / l] (cached: the same every tick)."""
+    scale = np.array([[r / 2], [r / l]])
+    scale.setflags(write=False)  # shared by every call
+    return scale
 
 
 def unicycle_step(poses: np.ndarray, velocities: np.ndarray, robot: RobotConfig) -> np.ndarray:
@@ -71,10 +85,16 @@ def unicycle_step(poses: np.ndarray, velocities: np.ndarray, robot: RobotConfig)
     dt = robot.time_step
     heading = poses[2]
     new = np.empty_like(poses, dtype=float)
-    new[0] = poses[0] + dt * np.cos(heading) * velocities[0]
-    new[1] = poses[1] + dt * np.sin(heading) * velocities[0]
-    turned = poses[2] + dt * velocities[1]
-    new[2] = np.arctan2(np.sin(turned), np.cos(turned))
+    # x += dt cos(heading) v, y += dt sin(heading) v, in rps's order, on both rows at once
+    step = new[:2]
+    np.cos(heading, out=step[0])
+    np.sin(heading, out=step[1])
+    step *= dt
+    step *= velocities[0]
+    np.add(poses[:2], step, out=step)  # poses + step, in rps's operand order
+    turned = dt * velocities[1]
+    np.add(heading, turned, out=turned)
+    np.arctan2(np.sin(turned), np.cos(turned), out=new[2])
     return new
 
 
@@ -82,6 +102,16 @@ def unicycle_step(poses: np.ndarray, velocities: np.ndarray, robot: RobotConfig)
 def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     """Every pair i < j of n robots (cached: the same every tick)."""
     return np.triu_indices(n, 1)
+
+
+@functools.lru_cache(maxsize=64)
+def _arena_bounds(arena: tuple[float, float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) (2, 1) columns [x; y] of the arena (cached: the same every tick)."""
+    x_min, x_max, y_min, y_max = arena
+    lower, upper = np.array([[x_min], [y_min]], dtype=float), np.array([[x_max], [y_max]], dtype=float)
+    lower.setflags(write=False)  # shared by every call
+    upper.setflags(write=False)
+    return lower, upper
 
 
 def count_violations(poses: np.ndarray, robot: RobotConfig,
@@ -93,12 +123,17 @@ def count_violations(poses: np.ndarray, robot: RobotConfig,
     <= collision_distance m apart; actuator: 1 if any robot's wheels were over the limit, else 0
     (rps counts ticks, not robots).
     """
-    x_min, x_max, y_min, y_max = robot.arena
-    x, y, heading = poses[0], poses[1], poses[2]
-    boundary = np.count_nonzero((x < x_min) | (x > x_max) | (y < y_min) | (y > y_max))
-    cx = x + robot.collision_offset * np.cos(heading)
-    cy = y + robot.collision_offset * np.sin(heading)
-    first, second = _pairs(len(x))
-    collision = np.count_nonzero(np.hypot(cx[first] - cx[second], cy[first] - cy[second]) <= robot.collision_distance)
-    actuator = int(actuator_violation is not None and bool(np.any(actuator_violation)))
+    xy, heading = poses[:2], poses[2]
+    lower, upper = _arena_bounds(robot.arena)
+    out = (xy < lower) | (xy > upper)  # (2, N): x, y out of range
+    boundary = np.count_nonzero(out[0] | out[1])
+    centres = np.empty((2, heading.shape[0]))  # rows cx, cy: each centre moved along its heading
+    np.cos(heading, out=centres[0])
+    np.sin(heading, out=centres[1])
+    centres *= robot.collision_offset
+    centres += xy
+    first, second = _pairs(heading.shape[0])
+    gaps = centres.take(first, axis=1) - centres.take(second, axis=1)  # (2, pairs)
+    collision = np.count_nonzero(np.hypot(gaps[0], gaps[1]) <= robot.collision_distance)
+    actuator = int(actuator_violation is not None and np.count_nonzero(actuator_violation) > 0)
     return Violations(int(boundary), int(collision), actuator)

@@ -64,6 +64,8 @@ class Learners:
         self.hold = np.zeros(n, dtype=np.int64)  # ticks left holding the action (step delay)
         self.deciding = np.zeros(n, dtype=bool)  # set by observe, consumed by decide
         self.sees_nothing = np.zeros(n, dtype=bool)  # every reading inf: far-away search
+        self._uniforms = np.empty((n, 2))  # decide()'s two draws per agent, filled in place
+        self._uniform_rows = list(self._uniforms)  # row views, one per agent (made once, not per tick)
 
     def reset_episode(self) -> None:
         """A new episode starts at random poses: drop transitions in flight and holds."""
@@ -89,21 +91,20 @@ class Learners:
         r, self.cases = reward(distances, inside, self.cfg.reward, self.cfg.sensors)
         self.sees_nothing = ~np.isfinite(distances).any(axis=1)
 
-        self.pending_state[nearby] = NO_STATE
-        self.hold[nearby] = 0
-        holding = ~nearby & (self.hold > 0)
-        self.hold[holding] -= 1
-        self.deciding = ~nearby & ~holding
-        self.learning = self.deciding & (self.pending_state != NO_STATE) & training
+        # nearby: hold reset; holding: count down. ~holding are nearby or deciding agents.
+        self.hold *= ~nearby
+        holding = self.hold > 0
+        self.hold -= holding
+        self.deciding = ~(nearby | holding)
+        pending = self.pending_state
+        self.learning = self.deciding & (pending != NO_STATE) if training else np.zeros_like(self.deciding)
 
-        changed = np.full(len(self.indices), NO_STATE, dtype=np.int64)
-        agents = np.flatnonzero(self.learning)
+        changed = np.where(self.learning, pending, NO_STATE)
+        agents = self.learning.nonzero()[0]
         if agents.size:
-            s = self.pending_state[agents]
-            qrts_update(self.q_local, q_swarm, s, self.pending_action[agents], r[agents], self.states[agents],
-                        lr.alpha, lr.gamma, lr.beta, agents=agents)
-            changed[agents] = s
-        self.pending_state[self.deciding] = NO_STATE  # consumed; decide() sets the next one
+            qrts_update(self.q_local, q_swarm, pending[agents], self.pending_action[agents], r[agents],
+                        self.states[agents], lr.alpha, lr.gamma, lr.beta, agents=agents)
+        pending[~holding] = NO_STATE  # nearby: dropped; deciding: consumed, decide() sets the next one
         self.rewards = np.where(holding, self.rewards, r)
         return changed
 
@@ -115,30 +116,39 @@ class Learners:
         Then (s_t, a) is pending and the action is held step_delay ticks. Other agents keep
         their action (in avoidance the world overrides it).
         """
-        agents = np.flatnonzero(self.deciding)
+        agents = self.deciding.nonzero()[0]
         if agents.size == 0:
             return self.actions.copy()
         lr = self.cfg.learning
         epsilon = lr.epsilon if training else lr.eval_epsilon
         # Two uniforms per deciding agent from its own stream: u[:, 0] explore?, u[:, 1] which action.
-        u = np.array([self.rngs[i].random(2) for i in agents])
+        # One call per agent (separate Generators cannot be drawn from in one call), in agent order,
+        # written in place into preallocated rows.
+        for i in agents.tolist():
+            self.rngs[i].random(out=self._uniform_rows[i])
+        u = self._uniforms.take(agents, axis=0)
+        pick = u[:, 1]
         s = self.states[agents]
-        swarm_rows = q_swarm[s] if q_swarm.ndim == 2 else q_swarm[agents, s]
+        swarm_rows = q_swarm.take(s, axis=0) if q_swarm.ndim == 2 else q_swarm[agents, s]
         q_rows = qrts_blend(self.q_local[agents, s], swarm_rows, lr.beta)  # (K, 3) Q'_i(s_t)
 
-        best = q_rows == q_rows.max(axis=1, keepdims=True)
-        n_best = best.sum(axis=1)
-        tie_pick = np.minimum((u[:, 1] * n_best).astype(np.int64), n_best - 1)
-        greedy = np.argmax(np.cumsum(best, axis=1) > tie_pick[:, None], axis=1)
-        uniform = np.minimum((u[:, 1] * N_ACTIONS).astype(np.int64), N_ACTIONS - 1)
-        previous = self.actions[agents]
-        other = (previous + 1 + np.minimum((u[:, 1] * 2).astype(np.int64), 1)) % N_ACTIONS
-        far_away = self.sees_nothing[agents] & lr.far_away_search
-        chosen = np.where(far_away, other, np.where(u[:, 0] < epsilon, uniform, greedy))
+        best = q_rows == np.maximum.reduce(q_rows, axis=1, keepdims=True)
+        # ranks[:, k]: best actions among 0..k, the last column counts them all (cumsum, minus its wrapper)
+        ranks = np.add.accumulate(best, axis=1, dtype=np.int64)
+        n_best = ranks[:, -1]
+        tie_pick = np.minimum((pick * n_best).astype(np.int64), n_best - 1)
+        greedy = (ranks > tie_pick[:, None]).argmax(axis=1)  # the tie_pick-th best action
+        uniform = np.minimum((pick * N_ACTIONS).astype(np.int64), N_ACTIONS - 1)
+        chosen = np.where(u[:, 0] < epsilon, uniform, greedy)
+        far_away = self.sees_nothing[agents]
+        if lr.far_away_search and far_away.any():
+            previous = self.actions[agents]
+            other = (previous + 1 + np.minimum((pick * 2).astype(np.int64), 1)) % N_ACTIONS
+            chosen = np.where(far_away, other, chosen)
 
         self.actions[agents] = chosen
         self.pending_state[agents] = s
         self.pending_action[agents] = chosen
         self.hold[agents] = lr.step_delay
-        self.deciding[:] = False
+        self.deciding.fill(False)
         return self.actions.copy()

@@ -15,7 +15,7 @@ import numpy as np
 
 def _bellman(q_sa: np.ndarray, q_next: np.ndarray, r: np.ndarray, alpha: float, gamma: float) -> np.ndarray:
     """(1 - alpha) Q(s,a) + alpha [r + gamma max_a Q(s',a)] for q_sa (K,), q_next (K, 3), r (K,)."""
-    return (1.0 - alpha) * q_sa + alpha * (r + gamma * q_next.max(axis=1))
+    return (1.0 - alpha) * q_sa + alpha * (r + gamma * np.maximum.reduce(q_next, axis=1))  # ufunc: no .max wrapper
 
 
 def _agents(agents: np.ndarray | None, n: int) -> np.ndarray:
@@ -41,7 +41,9 @@ def qrts_blend(q_local: np.ndarray, q_swarm: np.ndarray, beta: float) -> np.ndar
     Where Q_i equals Q_sw, Q' is Q_i exactly (the arithmetic would round it): so one agent, whose
     swarm table is its own, runs exactly plain Q-learning.
     """
-    return np.where(q_local == q_swarm, q_local, beta * q_local + (1.0 - beta) * q_swarm)
+    blended = np.asarray(beta * q_local + (1.0 - beta) * q_swarm)
+    np.copyto(blended, q_local, where=q_local == q_swarm)  # np.where without a second result array
+    return blended
 
 
 def qrts_update(q_local: np.ndarray, q_swarm: np.ndarray, s: np.ndarray, a: np.ndarray, r: np.ndarray,
@@ -54,7 +56,7 @@ def qrts_update(q_local: np.ndarray, q_swarm: np.ndarray, s: np.ndarray, a: np.n
     Returns the new values Q_i(s,a) (K,).
     """
     agents = _agents(agents, q_local.shape[0])
-    swarm_s, swarm_next = ((q_swarm[s, a], q_swarm[s_next]) if q_swarm.ndim == 2
+    swarm_s, swarm_next = ((q_swarm[s, a], q_swarm.take(s_next, axis=0)) if q_swarm.ndim == 2
                            else (q_swarm[agents, s, a], q_swarm[agents, s_next]))
     blended_sa = qrts_blend(q_local[agents, s, a], swarm_s, beta)
     blended_next = qrts_blend(q_local[agents, s_next], swarm_next, beta)
@@ -69,5 +71,5 @@ def swarm_aggregate(q_tables: np.ndarray) -> np.ndarray:
     q_tables (A, ...) -> (...): max_i Q_i if |max| >= |min|, else min_i Q_i. Works on whole
     tables (A, S, 3) or on selected rows (q_tables[:, rows] -> (R, 3)).
     """
-    high, low = q_tables.max(axis=0), q_tables.min(axis=0)
+    high, low = np.maximum.reduce(q_tables, axis=0), np.minimum.reduce(q_tables, axis=0)
     return np.where(np.abs(high) >= np.abs(low), high, low)

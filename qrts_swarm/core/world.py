@@ -99,7 +99,7 @@ class World:
     def step(self, actions: np.ndarray) -> Observation:
         """Apply one action per robot: avoidance for nearby robots, certificate, wheel clip, Euler step."""
         obs = self.observe()
-        nominal = self._action_velocities[:, np.asarray(actions, dtype=np.int64)]
+        nominal = self._action_velocities.take(np.asarray(actions, dtype=np.int64), axis=1)  # (2, N) columns
         velocities = self.avoidance(self.poses, nominal, obs.nearby)
         velocities, actuator = clip_wheel_speeds(velocities, self.cfg.robot)
         # rps checks the poses it is about to move from, with this step's wheel commands

@@ -76,19 +76,22 @@ class SwarmTable:
 
     def update(self, changed: np.ndarray, poses: np.ndarray) -> None:
         """Recompute the swarm rows agents changed this tick (changed (A,), -1 = none)."""
-        senders = np.flatnonzero(changed >= 0)
-        if senders.size == 0 or self.mode == "independent":
+        if self.mode == "independent":
             return
-        rows = np.unique(changed[senders])
+        senders = (changed >= 0).nonzero()[0]
+        if senders.size == 0:
+            return
+        # A row two agents changed appears twice: harmless, both write the same aggregate.
+        rows = changed[senders]
         if self.mode == "p2p" and self.comm_range > 0:
             xy = poses[:2]
             in_range = np.hypot(xy[0][:, None] - xy[0], xy[1][:, None] - xy[1]) <= self.comm_range
-            for j in senders:  # a sender's new row reaches every receiver in range (and itself)
-                s = changed[j]
-                self.received[in_range[:, j], j, s] = self.q_local[j, s]
+            # a sender's new row reaches every receiver in range (and itself): one write per (receiver, sender)
+            receivers, k = in_range[:, senders].nonzero()
+            self.received[receivers, senders[k], rows[k]] = self.q_local[senders[k], rows[k]]
             self.view[:, rows] = swarm_aggregate(np.moveaxis(self.received[:, :, rows], 1, 0))
         else:
-            self.view[rows] = swarm_aggregate(self.q_local[:, rows])
+            self.view[rows] = swarm_aggregate(self.q_local.take(rows, axis=1))  # take: q_local[:, rows], faster
 
     def global_table(self) -> np.ndarray:
         """Q_sw over all agents' tables (what summary.json hashes), whatever the mode."""
