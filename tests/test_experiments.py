@@ -124,3 +124,24 @@ def test_report_rejects_a_file_that_is_not_results(tmp_path):
     other.write_text(json.dumps({"schema": "qrts-swarm/summary/1"}))
     result = CliRunner().invoke(cli, ["experiment", "report", "--results", str(other)])
     assert result.exit_code == 2 and "not a results.json" in result.output
+
+
+def test_a_rerun_with_the_same_out_reuses_finished_runs_and_redoes_the_rest(quick_paper, tmp_path):
+    """Each finished run is in <out>/runs/<name>.json; run again, only the missing or stale ones train."""
+    out, results = quick_paper
+    for name in results["runs"]:
+        assert json.loads((out / "runs" / f"{name}.json").read_text()) == results["runs"][name]
+    again = tmp_path / "again"
+    (again / "runs").mkdir(parents=True)
+    kept, stale = "agents1_d0", "agents1_d5"
+    (again / "runs" / f"{kept}.json").write_text((out / "runs" / f"{kept}.json").read_text())
+    tampered = json.loads((out / "runs" / f"{stale}.json").read_text())
+    tampered["spec"]["episodes"] += 1  # another spec: not reused
+    (again / "runs" / f"{stale}.json").write_text(json.dumps(tampered))
+    (again / "runs" / "agents4_d0.json").write_text("{not json")  # unreadable: done again
+    rerun = ops.run_experiments(["step-delay-1", "step-delay-4"], again, quick=True, seed=3, progress=False)
+    assert rerun["reused_runs"] == [kept]
+    assert rerun["runs"][kept] == results["runs"][kept]
+    for name in (stale, "agents4_d0"):  # trained again, with the same seed: the same figures
+        assert rerun["runs"][name]["mcr_smoothed"] == results["runs"][name]["mcr_smoothed"]
+        assert json.loads((again / "runs" / f"{name}.json").read_text())["spec"] == results["runs"][name]["spec"]

@@ -464,7 +464,8 @@ def _experiment_command(name: str, summary: str) -> None:
     @experiment.command(name, help=f"{summary}.", short_help=summary)
     @click.option("--quick", is_flag=True, help="Smoke-test sizes (under 2 minutes on 2 cores), same pipeline.")
     @click.option("--out", type=click.Path(file_okay=False), default=None,
-                  help="Output folder for the PNGs and results.json [default: runs/experiments/NAME].")
+                  help="Output folder for the PNGs, results.json and runs/ (one file per finished run: the same "
+                       "command again resumes) [default: runs/experiments/NAME].")
     @click.option("--seed", type=int, default=0, show_default=True, help="Seed of every run.")
     @click.option("--jobs", type=int, default=2, show_default=True, help="Worker processes (one core each).")
     @click.option("--dry-run", is_flag=True, help="Print the runs and the estimated wall time; run nothing.")

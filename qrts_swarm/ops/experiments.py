@@ -9,6 +9,8 @@ several experiments share (the D = 1 runs of Figs. 6-9 and Table 2) are run once
 worker processes ("spawn"), largest first; each worker sends back only small data: the
 movmean-smoothed MCR downsampled, per-episode SRP, the evaluation figures. The figures
 (ops/plots.py) and results.json are drawn from those results alone, so `report` can redraw them.
+Each finished run is also written to <out>/runs/<name>.json: the same command run again after an
+interruption (Ctrl-C, a crash, a reboot) redoes only the runs that had not finished.
 
 Design decisions (docs/results.md repeats them):
 - Table 2: the trained local tables of the 1/4/8-agent D = 1 runs warm-start
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import concurrent.futures as futures
 import dataclasses
+import json
 import multiprocessing
 import os
 import queue as queue_module
@@ -36,6 +39,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from qrts_swarm import __version__
 from qrts_swarm.core.config import Config, LearningConfig
 from qrts_swarm.core.metrics import convergence_iteration, mcr, movmean, srp, srp_per_episode
 from qrts_swarm.core.tracks import create_track
@@ -202,6 +206,7 @@ def execute(spec: RunSpec) -> dict[str, Any]:
     stride = max(1, trained.ticks // CURVE_POINTS)
     result: dict[str, Any] = {
         "spec": dataclasses.asdict(spec),
+        "version": __version__,
         "ticks": trained.ticks,
         "train_wall_s": round(trained.wall_s, 3),
         "ticks_per_s": round(trained.ticks / trained.wall_s, 1),
@@ -285,20 +290,39 @@ def run_experiments(names: list[str], out: Path, *, quick: bool = False, seed: i
     protocol = QUICK if quick else FULL
     runs = plan(names, protocol, seed)
     start = time.perf_counter()
-    run_results = _run_pool(runs, jobs, progress)
+    run_dir = out / "runs"
+    reused = {spec.name: done for spec in runs if (done := finished_run(run_dir, spec)) is not None}
+    fresh = _run_pool([spec for spec in runs if spec.name not in reused], jobs, progress, run_dir)
+    run_results = {spec.name: reused.get(spec.name) or fresh[spec.name] for spec in runs}
     wall_s = time.perf_counter() - start
 
     experiments = list(EXPERIMENTS) if ALL in names else names
     results = assemble(run_results, experiments, protocol, quick=quick, seed=seed, jobs=jobs, wall_s=wall_s,
                        command=command)
+    results["reused_runs"] = sorted(reused)  # finished by an earlier, interrupted invocation: not in wall_s
     out.mkdir(parents=True, exist_ok=True)
     plots.write_figures(results, out)
     rundir.write_json(out / "results.json", results)
     return results
 
 
-def _run_pool(runs: list[RunSpec], jobs: int, progress: bool) -> dict[str, dict[str, Any]]:
-    """Every run in `jobs` spawned workers, largest first, with one progress bar per run and a total."""
+def finished_run(run_dir: Path, spec: RunSpec) -> dict[str, Any] | None:
+    """The result an earlier invocation wrote to <run_dir>/<name>.json for this exact spec and package
+    version, or None (absent, another spec or version, or unreadable: the run is done again)."""
+    path = run_dir / f"{spec.name}.json"
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(saved, dict) or saved.get("version") != __version__ or saved.get("spec") != dataclasses.asdict(spec):
+        return None
+    return saved
+
+
+def _run_pool(runs: list[RunSpec], jobs: int, progress: bool, run_dir: Path | None = None) -> dict[str, dict[str, Any]]:
+    """Every run in `jobs` spawned workers, largest first, with one progress bar per run and a total.
+    Each finished run is written to <run_dir>/<name>.json at once (atomically): an interrupted
+    invocation, run again with the same --out, does only the runs that had not finished."""
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")  # one core per worker: BLAS threads would fight the other workers
     context = multiprocessing.get_context("spawn")
@@ -315,6 +339,8 @@ def _run_pool(runs: list[RunSpec], jobs: int, progress: bool) -> dict[str, dict[
                 for future in finished:
                     spec = pending.pop(future)
                     results[spec.name] = future.result()  # a worker's exception surfaces here
+                    if run_dir is not None:
+                        rundir.write_json(run_dir / f"{spec.name}.json", results[spec.name])
                     bar.update(spec.name, spec.ticks())
         except BaseException:  # a failed run or Ctrl-C: do not start the runs still queued
             pool.shutdown(wait=False, cancel_futures=True)
