@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from qrts_swarm.bus import keys
+from qrts_swarm.bus import codec, keys
 from qrts_swarm.bus.codec import (KINDS, MAX_PAYLOAD_BYTES, N_ACTIONS, N_STATES, REASONS, SCHEMA_VERSION,
                                   Rejected, decode, encode, q_bound)
 
@@ -253,3 +253,20 @@ def test_keys_layout_parse_and_ids():
         keys.alive(run, "wizard", "a0")
     with pytest.raises(keys.BadKey, match="not a qrts-swarm key"):
         keys.parse("qrts/run-1/alive/wizard/a0")
+
+
+@given(st.lists(st.integers(0, N_STATES - 1), max_size=12))
+def test_repeated_states_are_found_exactly_as_np_unique_would(states):
+    array = np.array(states, dtype="<i4")
+    assert codec._has_repeats(array) == (np.unique(array).size != array.size)
+    fields = dict(sample_fields("q_rows"), states=array, values=np.zeros((array.size, 3)))
+    if np.unique(array).size != array.size:
+        with pytest.raises(Rejected, match="duplicate"):
+            encode("q_rows", **fields)
+    else:
+        assert decode("q_rows", encode("q_rows", **fields))["states"].tolist() == states
+
+
+def test_a_state_beyond_the_wire_int32_is_refused_before_packing():
+    with pytest.raises(Rejected, match="does not fit <i4"):
+        encode("q_rows", **dict(sample_fields("q_rows"), states=np.array([2**40, 1]), values=np.zeros((2, 3))))

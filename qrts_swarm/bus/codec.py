@@ -158,6 +158,10 @@ SCHEMAS: dict[str, Schema] = {
     }, id_field="request_id"),
 }
 KINDS = tuple(SCHEMAS)
+# (min, max) of each integer wire dtype (np.iinfo is rebuilt on every call: ~2 us each)
+_INT_LIMITS = {spec.dtype: (int(np.iinfo(spec.dtype).min), int(np.iinfo(spec.dtype).max))
+               for schema in SCHEMAS.values() for spec in schema.fields.values()
+               if spec.type == "array" and np.dtype(spec.dtype).kind == "i"}
 
 
 def q_bound(reward_abs_max: float, gamma: float) -> float:
@@ -224,7 +228,8 @@ def _to_wire(name: str, spec: Spec, value: Any) -> Any:
         allowed = {"f": "fiu", "i": "iu", "b": "b"}[wanted.kind]
         if array.dtype.kind not in allowed:
             raise Rejected("bad_type", f"{name}: dtype {array.dtype} cannot be sent as {spec.dtype}")
-        if wanted.kind == "i" and array.size and (array.min() < np.iinfo(wanted).min or array.max() > np.iinfo(wanted).max):
+        if wanted.kind == "i" and array.size and (array.min() < _INT_LIMITS[spec.dtype][0]
+                                                  or array.max() > _INT_LIMITS[spec.dtype][1]):
             raise Rejected("out_of_range", f"{name}: does not fit {spec.dtype}")
         data = np.ascontiguousarray(array, dtype=wanted)
         return {"dtype": spec.dtype, "shape": list(data.shape), "data": data.tobytes()}
@@ -351,9 +356,15 @@ def _check_array(name: str, spec: Spec, value: Any, sizes: dict[str, int], q_lim
     if dtype.kind != "b" and array.size:
         if (spec.lo is not None and array.min() < spec.lo) or (spec.hi is not None and array.max() > spec.hi):
             raise Rejected("out_of_range", f"{name}: elements outside [{spec.lo}, {spec.hi}]")
-    if spec.unique and np.unique(array).size != array.size:
+    if spec.unique and array.size > 1 and _has_repeats(array):
         raise Rejected("duplicate", f"{name}: repeated element")
     return array
+
+
+def _has_repeats(array: np.ndarray) -> bool:
+    """True if an element occurs twice (sorted neighbours equal: np.unique's test without its bookkeeping)."""
+    ordered = np.sort(array, axis=None)
+    return bool((ordered[1:] == ordered[:-1]).any())
 
 
 def _check_plain(name: str, value: Any, depth: int) -> None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import resource
 import signal
 import socket
 import sys
@@ -148,7 +149,9 @@ class NodeRuntime:
         """Write <out>/nodes/<role>-<id>.json (bus stats + `extra`) and close the session."""
         try:
             if self.out is not None:
-                record = {"stats": self.bus.stats(), "pid": self._pid, **(extra or {})}
+                usage = resource.getrusage(resource.RUSAGE_SELF)  # every thread's, Zenoh's included
+                record = {"stats": self.bus.stats(), "pid": self._pid, "cpu_s": round(usage.ru_utime + usage.ru_stime, 3),
+                          "wall_s": round(time.monotonic() - self.started, 3), **(extra or {})}
                 rundir.write_json(self.out / "nodes" / f"{self.bus.role}-{self.bus.node_id}.json", record)
         finally:
             self.bus.close()

@@ -251,7 +251,21 @@ def bus_run(agents: int, aggregation: str, iterations: int, seed: int = 0) -> tu
         if proc.returncode != 0:  # the run directory goes with the temporary folder: keep the logs' tails
             logs = "".join(f"\n{log.name}: {log.read_text(errors='replace')[-300:]}" for log in (out / "logs").glob("*.log"))
             raise RuntimeError(f"bus run failed ({proc.returncode}): {proc.stderr.read().decode()[-1000:]}{logs}")
-        return json.loads((out / "summary.json").read_text()), peaks
+        summary = json.loads((out / "summary.json").read_text())
+        summary["node_cpu_s"] = {path.stem: json.loads(path.read_text()).get("cpu_s") for path in (out / "nodes").glob("*.json")}
+        return summary, peaks
+
+
+def cpu_ms_per_tick(summary: dict) -> dict[str, float]:
+    """CPU (user + system, every thread) per tick by role, from a bus_run summary: agents summed, and in total."""
+    ticks = max(1, summary["iterations"])
+    by_role: dict[str, float] = {}
+    for node, cpu_s in summary["node_cpu_s"].items():
+        if cpu_s is not None:
+            role = node.split("-", 1)[0]
+            by_role[role] = by_role.get(role, 0.0) + 1000 * cpu_s / ticks
+    by_role["total"] = sum(by_role.values())
+    return {role: round(ms, 3) for role, ms in sorted(by_role.items())}
 
 
 def _children_hwm(parent: int) -> dict[str, int]:
@@ -284,8 +298,12 @@ def bench_bus_lockstep(quick: bool) -> dict:
     cases = []
     for aggregation in BUS_AGGREGATIONS:
         for agents in BUS_AGENTS:
+            cpu: list[dict[str, float]] = []
+
             def bus() -> float:
-                return bus_run(agents, aggregation, iterations)[0]["ticks_per_s"]
+                run = bus_run(agents, aggregation, iterations)[0]
+                cpu.append(cpu_ms_per_tick(run))
+                return run["ticks_per_s"]
 
             def inprocess() -> float:
                 result = train(Config(agents=agents, episodes=1, iterations=iterations, aggregation=aggregation))
@@ -294,9 +312,11 @@ def bench_bus_lockstep(quick: bool) -> dict:
             bus_samples, inprocess_samples = interleaved(bus, inprocess, repeats)
             bus_s, inprocess_s = summary(bus_samples), summary(inprocess_samples)
             cases.append({"agents": agents, "aggregation": aggregation, "iterations": iterations, "unit": "ticks/s",
-                          "bus": bus_s, "inprocess": inprocess_s, "ratio": bus_s["median"] / inprocess_s["median"]})
+                          "bus": bus_s, "inprocess": inprocess_s, "ratio": bus_s["median"] / inprocess_s["median"],
+                          "bus_cpu_ms_per_tick": {role: round(float(np.median([c[role] for c in cpu])), 3) for role in cpu[0]}})
     return {"description": "lockstep ticks/s, `qrts-swarm run --engine bus` (world's clock, from its first tick) "
-                           "vs train() in process, same Config", "cases": cases}
+                           "vs train() in process, same Config; bus_cpu_ms_per_tick: CPU of each role's processes "
+                           "(agents summed) per tick, start-up included", "cases": cases}
 
 
 @benchmark("bus_bytes")
