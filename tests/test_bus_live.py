@@ -314,3 +314,13 @@ def test_docs_example_subscriber_follows_a_run(endpoint, tmp_path):
         finally:
             follower.kill()
             follower.wait(timeout=5)
+
+
+def test_shared_memory_is_off_by_default_and_a_config_file_decides_otherwise(tmp_path):
+    """SHM maps ~15-25 MB per process on its first query and none of our payloads use it."""
+    from qrts_swarm.bus.session import build_config
+
+    assert build_config(SessionOptions()).get_json("transport/shared_memory/enabled") == "false"
+    config_file = tmp_path / "zenoh.json5"
+    config_file.write_text("{transport: {shared_memory: {enabled: true}}}")
+    assert build_config(SessionOptions(config_file=str(config_file))).get_json("transport/shared_memory/enabled") == "true"

@@ -44,7 +44,6 @@ from qrts_swarm.core.config import Config, LearningConfig
 from qrts_swarm.core.metrics import convergence_iteration, mcr, movmean, srp, srp_per_episode
 from qrts_swarm.core.tracks import create_track
 from qrts_swarm.engine import rundir
-from qrts_swarm.engine.train import train
 
 RESULTS_SCHEMA = "qrts-swarm/experiments/1"
 EVALUATION_SEED_OFFSET = 1  # evaluation episodes start from poses the training never saw
@@ -198,6 +197,9 @@ def _report(name: str, tick: int) -> None:
 
 def execute(spec: RunSpec) -> dict[str, Any]:
     """Train `spec`, evaluate it if asked, and return its small summary (no (T, A) arrays)."""
+    from qrts_swarm.engine.train import train  # here, not at the top: the CLI imports this module for
+    # its experiment list in every node process, and the world behind train() loads osqp and scipy (~20 MB)
+
     cfg = spec.config()
     trained = train(cfg, on_progress=lambda tick, _: _report(spec.name, tick))
     window = rundir.smoothing_window(cfg.agents, trained.ticks)
@@ -233,6 +235,8 @@ def execute(spec: RunSpec) -> dict[str, Any]:
 
 def _evaluate(spec: RunSpec, cfg: Config, q_local: np.ndarray, done: int) -> dict[str, Any]:
     """Table 2: greedy episodes (epsilon 0) from the trained tables; SRP per episode, mean, std."""
+    from qrts_swarm.engine.train import train  # (see execute)
+
     eval_cfg = cfg.replace(episodes=spec.evaluation_episodes, seed=cfg.seed + EVALUATION_SEED_OFFSET)
     evaluated = train(eval_cfg, training=False, q_init=q_local,
                       on_progress=lambda tick, _: _report(spec.name, done + tick))
@@ -255,6 +259,8 @@ def _dynamic(spec: RunSpec, cfg: Config, q_local: np.ndarray, done: int) -> dict
     for r in range(spec.dynamic_repeats):
         schedule[r * length] = first
         schedule[r * length + half] = second
+    from qrts_swarm.engine.train import train  # (see execute)
+
     eval_cfg = cfg.replace(episodes=spec.dynamic_repeats, iterations=length, seed=cfg.seed + EVALUATION_SEED_OFFSET)
     evaluated = train(eval_cfg, training=False, q_init=q_local, track_schedule=schedule, record_poses=True,
                       on_progress=lambda tick, _: _report(spec.name, done + tick))
