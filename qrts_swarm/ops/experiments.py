@@ -50,8 +50,9 @@ EVALUATION_SEED_OFFSET = 1  # evaluation episodes start from poses the training 
 CURVE_POINTS = 500  # points kept of each smoothed MCR curve: a 1M curve at k >= 15,000 loses nothing
 TRAJECTORY_POINTS = 400  # poses kept of each robot's Fig. 10 trajectory
 # Cost model for ordering runs and estimating wall time: seconds per tick = base + per agent.
-# Measured on this 2-core machine: 2770 ticks/s (1 agent), 2020 (4), 1640 (8).
-SECONDS_PER_TICK = (3.4e-4, 3.4e-5)
+# Fitted to the full paper run on this 2-core machine (two workers, docs/results.json): median
+# 5370 ticks/s (1 agent), 3340 (4), 2160 (8).
+SECONDS_PER_TICK = (1.6e-4, 3.7e-5)
 
 # The paper's figures, to print beside ours (Table 2; §3.3; §3.4).
 PAPER = {
