@@ -112,6 +112,7 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
             return dict(reward=float(learners.rewards[0]), late=loop.late, missed=loop.missed,
                         rows_filled=int(np.count_nonzero(np.any(view.reshape(-1, 3) != 0, axis=1))), resyncs=loop.resyncs, **digest)
 
+        node.loop_started()
         while not node.stop.is_set():
             if mode != "independent" and loop.unheard and time.monotonic() - last_resync >= RESYNC_EVERY_S:
                 last_resync = time.monotonic()

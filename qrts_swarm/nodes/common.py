@@ -2,6 +2,7 @@
 the swarm table over members' rows, and how a node learns the run's Config.
 
     node = NodeRuntime(bus, out)              # installs the signal handlers
+    node.loop_started()                       # the CPU from here on is recorded as cpu_s_loop
     while not node.stop.is_set():
         ...
         node.tick_done(t, reward=...)         # publishes `metrics` about once a second
@@ -102,7 +103,13 @@ class NodeRuntime:
         self._metrics_key = keys.metrics(bus.run_id, bus.role, bus.node_id)
         self._host, self._pid = socket.gethostname(), os.getpid()
         self.faults_applied = 0
+        self._cpu_at_loop: float | None = None
         bus.subscribe(keys.fault(bus.run_id), "fault", self._on_fault)  # before the token: directives reach us
+
+    def loop_started(self) -> None:
+        """Mark the start of the main loop: finish() then also records the CPU spent since (cpu_s_loop),
+        the steady-state cost without imports and set-up."""
+        self._cpu_at_loop = _cpu_s()
 
     def tick_done(self, tick: int, **figures: float) -> None:
         """Publish `metrics` if a second has passed since the last ones."""
@@ -149,12 +156,19 @@ class NodeRuntime:
         """Write <out>/nodes/<role>-<id>.json (bus stats + `extra`) and close the session."""
         try:
             if self.out is not None:
-                usage = resource.getrusage(resource.RUSAGE_SELF)  # every thread's, Zenoh's included
-                record = {"stats": self.bus.stats(), "pid": self._pid, "cpu_s": round(usage.ru_utime + usage.ru_stime, 3),
+                cpu = _cpu_s()
+                record = {"stats": self.bus.stats(), "pid": self._pid, "cpu_s": round(cpu, 3),
+                          "cpu_s_loop": None if self._cpu_at_loop is None else round(cpu - self._cpu_at_loop, 3),
                           "wall_s": round(time.monotonic() - self.started, 3), **(extra or {})}
                 rundir.write_json(self.out / "nodes" / f"{self.bus.role}-{self.bus.node_id}.json", record)
         finally:
             self.bus.close()
+
+
+def _cpu_s() -> float:
+    """User + system CPU seconds of this process, every thread's (Zenoh's included)."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
 
 
 FAULT_OPS = ("link", "partition", "heal")

@@ -83,6 +83,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
         stash: list[dict] = []  # q_rows of ticks not reached yet
         pending_tick: dict | None = None
         current = -1
+        node.loop_started()
         while not node.stop.is_set():
             if world_starts.count != starts_seen:
                 starts_seen, current, stash = world_starts.count, -1, []

@@ -88,6 +88,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
         seen_at: dict[str, float] = {}
         period = 1.0 / REALTIME_HZ
         clock_start = time.monotonic() - tick * period
+        node.loop_started()
         for episode in range(first_episode, cfg.episodes):
             if snapshot is not None and episode == first_episode:
                 obs = world.reset(poses=snapshot["poses"])

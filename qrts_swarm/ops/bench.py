@@ -252,12 +252,13 @@ def bus_run(agents: int, aggregation: str, iterations: int, seed: int = 0) -> tu
             logs = "".join(f"\n{log.name}: {log.read_text(errors='replace')[-300:]}" for log in (out / "logs").glob("*.log"))
             raise RuntimeError(f"bus run failed ({proc.returncode}): {proc.stderr.read().decode()[-1000:]}{logs}")
         summary = json.loads((out / "summary.json").read_text())
-        summary["node_cpu_s"] = {path.stem: json.loads(path.read_text()).get("cpu_s") for path in (out / "nodes").glob("*.json")}
+        summary["node_cpu_s"] = {path.stem: json.loads(path.read_text()).get("cpu_s_loop") for path in (out / "nodes").glob("*.json")}
         return summary, peaks
 
 
 def cpu_ms_per_tick(summary: dict) -> dict[str, float]:
-    """CPU (user + system, every thread) per tick by role, from a bus_run summary: agents summed, and in total."""
+    """CPU (user + system, every thread) per tick by role from each node's main-loop start (imports and
+    set-up left out), from a bus_run summary: agents summed, and in total."""
     ticks = max(1, summary["iterations"])
     by_role: dict[str, float] = {}
     for node, cpu_s in summary["node_cpu_s"].items():
@@ -316,7 +317,7 @@ def bench_bus_lockstep(quick: bool) -> dict:
                           "bus_cpu_ms_per_tick": {role: round(float(np.median([c[role] for c in cpu])), 3) for role in cpu[0]}})
     return {"description": "lockstep ticks/s, `qrts-swarm run --engine bus` (world's clock, from its first tick) "
                            "vs train() in process, same Config; bus_cpu_ms_per_tick: CPU of each role's processes "
-                           "(agents summed) per tick, start-up included", "cases": cases}
+                           "(agents summed) per tick, from each node's main-loop start", "cases": cases}
 
 
 @benchmark("bus_bytes")
