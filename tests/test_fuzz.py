@@ -9,6 +9,10 @@ What is asserted (and why it is exact enough):
 - summary.json's "bus"/"rejected" is the sum of the nodes' counts, by reason;
 - the run ends with the same q_swarm_sha256 as the same seeded run without the fuzzer.
 Every fuzz payload is checked locally to be refused before it is sent (decode, tick window, sender).
+The fuzzing must end END_MARGIN ticks before the run does: a refusal is only counted by a node still
+running. Fuzz messages go through the router while the run's own go peer to peer, so load slows the
+fuzzer (its own Python, ~0.15 ms a message) more than the run: with six busy loops on the 2 cores,
+10,000 messages took 7-13 s, i.e. 2,300 to 4,800 ticks (a 2,500-tick run once ended first).
 """
 
 from __future__ import annotations
@@ -36,7 +40,8 @@ from qrts_swarm.nodes.common import run_q_bound
 
 pytestmark = pytest.mark.timeout(240)
 AGENTS = ("a0", "a1")
-ITERATIONS = 2500
+ITERATIONS = 12_000  # long enough that the fuzzing ends mid-run even on a loaded machine (see above)
+END_MARGIN = 500  # ticks the run still has to go when the last fuzz message is sent
 SEED = 11
 FUZZ_MESSAGES = 10_000
 FUZZ_START_TICK = TICK_BEHIND + 100  # stale ticks below the window stay >= 0
@@ -299,7 +304,8 @@ def test_fuzzed_run_rejects_everything_and_learns_the_same_table(tmp_path):
     print(json.dumps(summary["bus"]["rejected"]))
 
     assert report["sent"] >= FUZZ_MESSAGES
-    assert report["end_tick"] < ITERATIONS, "the fuzzer must finish while the run is still going"
+    # every node must still be running when the last fuzz message arrives, or its refusal is not counted
+    assert report["end_tick"] < ITERATIONS - END_MARGIN, f"the fuzzer ended at tick {report['end_tick']}: too late"
     stats = node_stats(fuzz_out)
     assert set(stats) == {"world-world", "coordinator-coordinator", "launcher-launcher",
                           *(f"agent-{a}" for a in AGENTS)}, "every node must live to write its stats"
