@@ -21,6 +21,7 @@ from qrts_swarm.core.config import Config
 from qrts_swarm.core.qrts import swarm_aggregate
 from qrts_swarm.engine import rundir
 from qrts_swarm.engine.train import train
+from processes import processes_with  # tests/processes.py
 
 pytestmark = pytest.mark.timeout(90)
 SUMMARY_FIELDS = ("schema", "run_id", "engine", "aggregation", "clock", "seed", "agents", "iterations", "wall_s",
@@ -29,21 +30,6 @@ SUMMARY_FIELDS = ("schema", "run_id", "engine", "aggregation", "clock", "seed", 
 
 def cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "qrts_swarm", *args]
-
-
-def processes_with(marker: str) -> dict[int, str]:
-    """pid -> command line of every process (but this one) whose command line contains `marker`."""
-    found = {}
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit() or int(entry) == os.getpid():
-            continue
-        try:
-            cmdline = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except OSError:
-            continue
-        if marker in cmdline and "qrts_swarm" in cmdline:
-            found[int(entry)] = cmdline
-    return found
 
 
 def kill_everything(*markers: str) -> None:

@@ -21,6 +21,7 @@ from qrts_swarm.bus import Inbox, keys
 from qrts_swarm.ops.control import OpsError
 from qrts_swarm.ops.faults import Faults
 from qrts_swarm.ops.monitor import Monitor
+from processes import processes_with  # tests/processes.py
 
 T = TypeVar("T")
 
@@ -34,20 +35,6 @@ def wait_until(condition: Callable[[], T], timeout: float, what: str, every: flo
             return value
         time.sleep(every)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-
-
-def processes_with(marker: str) -> list[int]:
-    found = []
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit() or int(entry) == os.getpid():
-            continue
-        try:
-            cmdline = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except OSError:
-            continue
-        if marker in cmdline and "qrts_swarm" in cmdline:
-            found.append(int(entry))
-    return found
 
 
 class Swarm:
