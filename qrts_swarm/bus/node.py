@@ -232,8 +232,7 @@ class Bus:
         """Encode (validating) and publish; False if the fault hook dropped it."""
         payload = encode(kind, **fields)
         fault = None if kind in _UNFAULTED_KINDS else self._fault_for("out", self.node_id)
-        if fault is not None and fault.drop_rate and self._draw() < fault.drop_rate:
-            self._bump_fault(self._dropped, "out")
+        if self._drops(fault, "out"):
             return False
         if fault is not None and fault.delay_s > 0:
             self._bump_fault(self._delayed, "out")
@@ -275,10 +274,8 @@ class Bus:
             return
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
-        senders = self._senders(key)
-        fault = None if senders[-1:] and senders[-1] in _UNFAULTED_CHANNELS else self._fault_for("in", *senders)
-        if fault is not None and fault.drop_rate and self._draw() < fault.drop_rate:
-            self._bump_fault(self._dropped, "in")
+        fault = self._fault_in(key)
+        if self._drops(fault, "in"):
             return
         if fault is not None and fault.delay_s > 0:
             self._bump_fault(self._delayed, "in")
@@ -358,9 +355,7 @@ class Bus:
                     self._rejected["reply_error"] += 1
                 continue
             key = str(sample.key_expr)
-            fault = self._fault_for("in", *self._senders(key))  # a partition cuts queries too
-            if fault is not None and fault.drop_rate and self._draw() < fault.drop_rate:
-                self._bump_fault(self._dropped, "in")
+            if self._drops(self._fault_in(key), "in"):  # a partition cuts queries too
                 continue
             message = self._decode(kind, key, sample.payload.to_bytes())
             if message is not None:
@@ -432,6 +427,19 @@ class Bus:
     def _draw(self) -> float:
         with self._lock:
             return self._rng.random()
+
+    def _fault_in(self, key: str) -> LinkFault | None:
+        """The "in" fault for a message (or reply) on `key`: by its sender, then its channel; none on
+        the control and observation channels."""
+        senders = self._senders(key)
+        return None if senders[-1:] and senders[-1] in _UNFAULTED_CHANNELS else self._fault_for("in", *senders)
+
+    def _drops(self, fault: LinkFault | None, direction: str) -> bool:
+        """Draw whether `fault` drops this message; a drop is counted."""
+        if fault is not None and fault.drop_rate and self._draw() < fault.drop_rate:
+            self._bump_fault(self._dropped, direction)
+            return True
+        return False
 
     def _fault_for(self, direction: str, *senders: str) -> LinkFault | None:
         table = self._faults[direction]
