@@ -31,7 +31,7 @@ from qrts_swarm.core.learner import Learners
 from qrts_swarm.core.qrts import swarm_aggregate
 from qrts_swarm.engine import rundir
 from qrts_swarm.nodes.common import (DEFAULT_DEADLINE_S, POLL_S, MemberTables, NodeRuntime, agent_index,
-                                     WorldStarts, fetch_config, run_q_bound, table_digest)
+                                     WorldStarts, fetch_config, from_member, run_q_bound, table_digest)
 
 log = logging.getLogger("qrts_swarm.nodes.agent")
 COORDINATOR_ID = "coordinator"
@@ -141,9 +141,8 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
                 if m["kind"] == "qsw_rows":
                     view[m["states"]] = m["values"]
                 elif m["agent"] != agent_id and (in_range is None or _in_range(in_range, members, m["agent"])):
-                    if not (m["agent"] in members or m["agent"] in swarm.index or m["agent"] in membership.ids("agent")):
-                        bus.reject("unknown_sender", f"q_rows from {m['agent']!r}, neither a member nor alive")
-                        return  # a forged peer id would add a member to eq. 3
+                    if not from_member(bus, membership, m["agent"], members, swarm.index):
+                        return
                     swarm.set_rows(m["agent"], m["states"], m["values"])
 
             loop.apply_stashed(t - 1, apply)

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from qrts_swarm.bus import Bus, keys
+from qrts_swarm.bus import Bus, Membership, keys
 from qrts_swarm.bus.codec import q_bound
 from qrts_swarm.core.config import Config
 from qrts_swarm.core.qrts import swarm_aggregate
@@ -208,6 +208,15 @@ def apply_fault(bus: Bus, op: str, args: dict[str, Any]) -> int:
             bus.set_fault("in", 1.0, peer=member)
         return len(others)
     raise ValueError(f"unknown fault op {op!r}: use one of {', '.join(FAULT_OPS)}")
+
+
+def from_member(bus: Bus, membership: Membership, agent: str, *known) -> bool:
+    """Rows count only from an agent in one of `known` (a tick's list, the swarm's members) or whose token
+    is alive: a forged id would add a member to eq. 3. Otherwise the message is refused and counted."""
+    if any(agent in ids for ids in known) or agent in membership.ids("agent"):
+        return True
+    bus.reject("unknown_sender", f"q_rows from {agent!r}, neither a member nor alive")
+    return False
 
 
 class WorldStarts:

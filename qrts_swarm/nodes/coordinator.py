@@ -18,7 +18,7 @@ from qrts_swarm.bus import Bus, Inbox, Membership, SessionOptions, keys
 from qrts_swarm.core.config import Config
 from qrts_swarm.engine import rundir
 from qrts_swarm.nodes.common import (DEFAULT_DEADLINE_S, POLL_S, MemberTables, NodeRuntime, WorldStarts,
-                                     run_q_bound, table_digest)
+                                     from_member, run_q_bound, table_digest)
 
 log = logging.getLogger("qrts_swarm.nodes.coordinator")
 COORDINATOR_ID = "coordinator"
@@ -62,14 +62,6 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
         restored = _from_checkpoint(bus, swarm, out)
         first_tick = True
         bus.declare_token()
-
-        def from_member(rows: dict) -> bool:
-            """Rows count only from an agent a tick listed or whose token is alive (a forged id would add a member)."""
-            agent = rows["agent"]
-            if agent in swarm.index or agent in membership.ids("agent"):
-                return True
-            bus.reject("unknown_sender", f"q_rows from {agent!r}, neither a member nor alive")
-            return False
         qsw_key = keys.qsw(run_id)
         bus.publisher(qsw_key)
 
@@ -95,7 +87,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             else:
                 message, pending_tick = pending_tick, None
             if message["kind"] == "q_rows":
-                if not from_member(message):
+                if not from_member(bus, membership, message["agent"], swarm.index):
                     continue
                 if message["tick"] > current:
                     stash.append(message)
@@ -141,7 +133,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
                         if rows["tick"] > t + 1:  # the world moved on: publish what we have
                             break
                     continue
-                if not from_member(rows):
+                if not from_member(bus, membership, rows["agent"], swarm.index):
                     continue
                 if rows["tick"] > t:
                     stash.append(rows)
