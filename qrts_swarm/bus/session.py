@@ -17,7 +17,8 @@ Options (and what they map to in the Zenoh config; the same in every node):
     --lease-ms MS                    transport/link/tx/lease     (default 1000: a SIGSTOPped peer is dropped in ~1 s)
 
 Multicast scouting is off unless the config file turns it on (it costs 500 ms per open and floods
-the LAN); without a config file, so is shared memory (~15-25 MB per process; no payload of ours uses it). Endpoints are `<proto>/<host>:<port>`; the loopback convention is `tcp/127.0.0.1:<port>`.
+the LAN); without a config file, so is shared memory (no payload of ours uses it).
+Endpoints are `<proto>/<host>:<port>`; the loopback convention is `tcp/127.0.0.1:<port>`.
 Every failure to open raises `BusError` with one line naming the option and the fix.
 """
 
@@ -145,8 +146,8 @@ def build_config(opts: SessionOptions) -> zenoh.Config:
         if _config_value(config, "connect/timeout_ms") is None:
             config.insert_json5("connect/timeout_ms", str(PEER_CONNECT_TIMEOUT_MS))
     if not opts.config_file:  # (a config file's setting, or Zenoh's default, stands)
-        # Our payloads are < 10 KB and never use an SHM provider, yet SHM support maps ~15-25 MB per
-        # process on its first query (measured: an agent's peak 70 -> 53 MB).
+        # Our payloads are < 10 KB and never use an SHM provider; with Zenoh's defaults a node grew by
+        # 15-25 MB on its first queries (docs/performance.md, bus_memory).
         config.insert_json5("transport/shared_memory/enabled", "false")
     config.insert_json5("transport/link/tx/lease", str(opts.lease_ms))
     config.insert_json5("transport/link/tx/keep_alive", str(KEEP_ALIVE_PER_LEASE))
