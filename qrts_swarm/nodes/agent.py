@@ -12,6 +12,7 @@ Missed row messages (a barrier deadline, a fault, a hang): at most once per RESY
 re-fetches by query what it missed (Q_sw, or the peers' tables), never otherwise, so a fault-free
 lockstep run is unchanged. Metrics carry a digest of the view (view_crc at view_tick, every
 DIGEST_EVERY ticks, the same ticks in every agent) for monitors to compare.
+Without --config the agent waits (logging) until a world answers on the `config` key.
 Start: Q_i from <out>/agents/<id>.npz if it belongs to this run, else the swarm table (coordinator:
 `qsw/table`; p2p: eq. 3 over the peers' `q/<peer>/table`), else zeros. Checkpoints every
 --checkpoint-every ticks and at exit.
@@ -59,10 +60,8 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
         # the config and qsw/table queries reach them (a get sent before that finds nobody).
         membership.wait_for("world", 1, timeout=START_WAIT_S)
         if cfg is None:
-            cfg = fetch_config(bus)
-            if cfg is None:
-                log.error("%s: no world answered on %s; pass --config or start the world first",
-                          agent_id, keys.config(run_id))
+            cfg = _config_from_world(bus, membership, node, agent_id)
+            if cfg is None:  # stopped while waiting
                 return 0
         bus.q_bound = run_q_bound(cfg)
         mode = cfg.aggregation
@@ -193,6 +192,18 @@ def _in_range(in_range_row: np.ndarray, members: list[str], sender: str) -> bool
         return bool(in_range_row[members.index(sender)])
     except ValueError:
         return False
+
+
+def _config_from_world(bus: Bus, membership: Membership, node: NodeRuntime, agent_id: str) -> Config | None:
+    """The run's Config from the world's config queryable, waiting until one answers (on another host the
+    world, or the routers' link to it, may come up later); None only if the agent is stopped first."""
+    while not node.stop.is_set():
+        cfg = fetch_config(bus)
+        if cfg is not None:
+            return cfg
+        log.warning("%s: no world answered on %s yet; waiting (or pass --config)", agent_id, keys.config(bus.run_id))
+        membership.wait_for("world", 1, timeout=START_WAIT_S)
+    return None
 
 
 def _warm_start(bus: Bus, cfg: Config, agent_id: str, out: Path | None):
