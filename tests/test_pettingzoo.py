@@ -13,8 +13,7 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from qrts_swarm.core.config import Config
 from qrts_swarm.core.reward import reward
-from qrts_swarm.core.sensors import sensor_states
-from qrts_swarm.core.state import N_STATES, encode_state
+from qrts_swarm.core.state import N_STATES, encode_state, sensor_states
 from qrts_swarm.core.streams import world_rng
 from qrts_swarm.core.world import World
 from qrts_swarm.envs import parallel_env

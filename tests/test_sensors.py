@@ -8,7 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from qrts_swarm.core.config import SensorConfig
-from qrts_swarm.core.sensors import read_sensors, sensor_states
+from qrts_swarm.core.sensors import read_sensors
+from qrts_swarm.core.state import sensor_states
 from qrts_swarm.core.tracks import Track, get_track
 
 N_VERTICES = 128

@@ -26,8 +26,7 @@ import numpy as np
 from qrts_swarm.core.config import Config
 from qrts_swarm.core.qrts import qrts_blend, qrts_update
 from qrts_swarm.core.reward import reward
-from qrts_swarm.core.sensors import sensor_states
-from qrts_swarm.core.state import N_ACTIONS, N_STATES, STRAIGHT, encode_state
+from qrts_swarm.core.state import N_ACTIONS, N_STATES, STRAIGHT, encode_state, sensor_states
 from qrts_swarm.core.streams import agent_rng
 
 NO_STATE = -1  # no pending transition / no row changed

@@ -3,7 +3,7 @@
     rewards, cases = reward(distances, inside, cfg.reward, cfg.sensors)
 
 Readings d (A, 4): 0 front-left (+60 deg), 1 front, 2 front-right (-60 deg), 3 back; inf = no
-echo. Table 1 states s (1 near, 2 mid, 3 far or none) come from qrts_swarm.core.sensors. The
+echo. Table 1 states s (1 near, 2 mid, 3 far or none) come from qrts_swarm.core.state. The
 paper names the cases and the cues (side sensors compared for the middle, front and back sensors
 for heading in or out, which side is nearer for the turn direction); the rules below are ours.
 
@@ -33,7 +33,7 @@ import functools
 import numpy as np
 
 from qrts_swarm.core.config import RewardConfig, SensorConfig
-from qrts_swarm.core.sensors import sensor_states
+from qrts_swarm.core.state import sensor_states
 
 N_CASES = 13
 FRONT_LEFT, FRONT, FRONT_RIGHT, BACK = 0, 1, 2, 3

@@ -1,4 +1,4 @@
-"""The four ultrasonic range sensors (paper §2.1) and their Table 1 states.
+"""The four ultrasonic range sensors (paper §2.1): what each robot reads (Table 1 states: core.state).
 
 Each robot casts `len(angles_deg)` rays from its centre, at the given angles to its heading
 (front-left +60, front 0, front-right -60, back 180 degrees by default), against both borders of
@@ -45,9 +45,3 @@ def read_sensors(poses: np.ndarray, track: Track, sensors: SensorConfig,
         if sensors.dropout > 0:
             distances[rng.random(distances.shape) < sensors.dropout] = np.inf
     return distances
-
-
-def sensor_states(distances: np.ndarray, sensors: SensorConfig) -> np.ndarray:
-    """Table 1, (N, 4) int8: d <= near -> 1; near < d <= mid -> 2; d > mid or inf -> 3."""
-    # bool viewed as int8 (0/1): the arithmetic stays in int8, no int64 temporaries and cast back
-    return 3 - (distances <= sensors.mid).view(np.int8) - (distances <= sensors.near).view(np.int8)

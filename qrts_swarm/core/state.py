@@ -3,13 +3,15 @@
     index = inside * 81 + 27 * (s0 - 1) + 9 * (s1 - 1) + 3 * (s2 - 1) + (s3 - 1)
 
 s0 front-left (+60 deg), s1 front, s2 front-right (-60 deg), s3 back, each in {1, 2, 3}
-(qrts_swarm.core.sensors.sensor_states). The "robot nearby" flag is not part of the table: it
+(sensor_states below). The "robot nearby" flag is not part of the table: it
 pauses learning and hands the robot to collision avoidance (qrts_swarm.core.learner).
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from qrts_swarm.core.config import SensorConfig
 
 N_SENSORS = 4
 N_SENSOR_STATES = 3  # Table 1: 1 near, 2 mid, 3 far or no echo
@@ -20,6 +22,12 @@ TURN_RIGHT, TURN_LEFT, STRAIGHT = 0, 1, 2
 ACTION_NAMES = ("turn right", "turn left", "straight")
 
 _SENSOR_WEIGHTS = np.array([27, 9, 3, 1], dtype=np.int64)  # s0 is the most significant digit
+
+
+def sensor_states(distances: np.ndarray, sensors: SensorConfig) -> np.ndarray:
+    """Table 1, (N, 4) int8: d <= near -> 1; near < d <= mid -> 2; d > mid or inf -> 3."""
+    # bool viewed as int8 (0/1): the arithmetic stays in int8, no int64 temporaries and cast back
+    return 3 - (distances <= sensors.mid).view(np.int8) - (distances <= sensors.near).view(np.int8)
 
 
 def encode_state(sensor_states: np.ndarray, inside: np.ndarray) -> np.ndarray:

@@ -51,8 +51,7 @@ from pettingzoo import ParallelEnv
 
 from qrts_swarm.core.config import Config
 from qrts_swarm.core.reward import reward
-from qrts_swarm.core.sensors import sensor_states
-from qrts_swarm.core.state import N_ACTIONS, N_STATES, STRAIGHT, encode_state
+from qrts_swarm.core.state import N_ACTIONS, N_STATES, STRAIGHT, encode_state, sensor_states
 from qrts_swarm.core.streams import world_rng
 from qrts_swarm.core.tracks import get_track
 from qrts_swarm.core.world import Observation, World
