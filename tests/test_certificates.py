@@ -351,32 +351,3 @@ def test_unpolished_answers_are_finished_to_the_tight_tolerance(monkeypatch):
         A, b = robust_rows(poses, boundary=ARENA)
         assert active_rows(A, b, wheels(dxu_hat)) > 0
         assert worst_violation(A, b, wheels(dxu)) <= TOL
-
-
-def test_robust_screening_is_exact_and_only_skips_rows_that_cannot_bind(monkeypatch):
-    """The screened certificate (no rows built when none can bind over the wheel box) returns exactly
-    what the full computation returns, call by call; and whenever it screened, every row of the full
-    set (built independently, rps-style) holds for ANY wheel speeds in the box: 12.5 |a|_1 <= b."""
-    built = []
-    pair_rows = ours._pair_rows
-    monkeypatch.setattr(ours, "_pair_rows", lambda *args: built.append(1) or pair_rows(*args))
-    screened = ours.create_unicycle_differential_drive_barrier_certificate_with_boundary()
-    full = ours.create_unicycle_differential_drive_barrier_certificate_with_boundary()
-    rng = np.random.default_rng(7)
-    n_screened = 0
-    for trial in range(400):
-        n = int(rng.integers(1, 9))
-        poses = np.vstack((rng.uniform(-1.55, 1.55, n), rng.uniform(-0.95, 0.95, n), rng.uniform(-np.pi, np.pi, n)))
-        dxu = np.vstack((rng.uniform(-0.2, 0.2, n), rng.uniform(-3.0, 3.0, n)))  # some wheels over 12.5
-        before = len(built)
-        out = screened(dxu, poses)
-        if len(built) == before:  # screened: no row was built
-            n_screened += 1
-            A, b = robust_rows(poses, boundary=ARENA)
-            general = slice(0, len(b) - 4 * n)  # every row but the box rows
-            assert np.all(12.5 * np.abs(A[general]).sum(axis=1) <= b[general])
-            assert np.all(np.abs(wheels(dxu)) <= 12.5)
-        expected = full(dxu, poses, screening=False)
-        assert np.array_equal(out, expected), trial
-    assert screened.stats == full.stats
-    assert 20 < n_screened < 380  # both branches were exercised

@@ -1,4 +1,4 @@
-"""The per-track cached layouts (Track.crossing_edges, Track.ray_endpoints) give the same answers as
+"""The per-track cached layout (Track.crossing_edges) gives the same answers as
 computing from the raw segments, and points_in_polygon agrees with a plain even-odd reference."""
 
 import numpy as np

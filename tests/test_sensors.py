@@ -158,10 +158,13 @@ def test_shapes_for_zero_one_and_many_robots():
         assert readings.shape == (n, 4) and sensor_states(readings, SensorConfig()).shape == (n, 4)
 
 
-def test_ray_distances_on_raw_segments_equal_the_cached_layout():
-    from qrts_swarm.core.geometry import ray_distances
-    track = get_track("rounded_rectangle")
-    poses = track.sample_pose(np.random.default_rng(16), 50, where="arena")
-    angles = poses[2][:, None] + MOUNTING
-    assert np.array_equal(ray_distances(poses, angles, track.segments),
-                          ray_distances(poses, angles, track.segments, track.ray_endpoints))
+def test_a_ray_through_a_vertex_counts_and_a_ray_along_a_segment_does_not():
+    from qrts_swarm.core.sensors import cast_rays
+    square = np.array([[1.0, -1.0, 1.0, 1.0], [1.0, 1.0, -1.0, 1.0],  # x = 1 and y = 1 sides, meeting at (1, 1)
+                       [2.0, 0.0, 3.0, 0.0]])  # lies on the ray along +x from the origin
+    poses = np.array([[0.0, 0.0], [0.0, 0.0], [0.0, np.pi / 4]])  # heading +x; heading at the corner
+    d = cast_rays(poses, np.array([0.0]), square, 10.0)
+    assert d[0, 0] == 1.0  # the x = 1 side, not the collinear segment at 2..3
+    assert np.isclose(d[1, 0], np.sqrt(2.0))  # through the shared vertex (1, 1)
+    assert cast_rays(poses, np.array([np.pi]), square, 10.0).tolist() == [[np.inf], [np.inf]]  # nothing behind
+    assert cast_rays(poses, np.array([0.0]), square, 0.5).tolist() == [[np.inf], [np.inf]]  # beyond max_range

@@ -17,7 +17,10 @@ Every certificate is the quadratic program (DESIGN.md §2)
          |u| <= wheel limit (robust certificate only).
 
 How it is solved (and why it is fast):
-- the rows are assembled with numpy over all pairs at once (np.triu_indices), never a Python loop;
+- every row, its bound, the check of u_hat against all of them and the QP's linear term are built by
+  one compiled loop over robots and pairs (`_assemble_rows`, numba), in rps's row order: a 20-robot
+  tick's ~300 rows cost microseconds, where assembling them from numpy arrays cost ~100 us of
+  Python calls;
 - the sparsity pattern is fixed per robot count (every pair always present), so one OSQP solver
   per robot count is set up once and afterwards only updated (Ax, q, l, u) and warm-started;
 - if u_hat already satisfies every row it IS the optimum (the objective is zero there), so it is
@@ -43,6 +46,9 @@ from __future__ import annotations
 import functools
 from dataclasses import asdict, dataclass
 
+import math
+
+import numba
 import numpy as np
 import osqp
 import scipy.sparse as sp
@@ -61,12 +67,7 @@ _POLISH_SUCCEEDED = 1
 # Cost of one unit of slack squared, relative to the cost of changing a command by one unit squared.
 SLACK_WEIGHT = 1e4
 
-# Relative safety margin of the exact row screening of the robust certificate (see may_bind).
-SCREEN_MARGIN = 1e-9
-
 _SOLVED = osqp.SolverStatus.OSQP_SOLVED
-# +y, -y, +x, -x: rps's order of the four boundary rows of each robot
-_BOUNDARY_DIRECTIONS = np.array([[0.0, 1.0], [0.0, -1.0], [1.0, 0.0], [-1.0, 0.0]])
 
 
 @dataclass
@@ -86,76 +87,6 @@ class CertificateStats:
 # ---------------------------------------------------------------------------------------------
 # Constraint rows (shared by every certificate)
 
-@functools.lru_cache(maxsize=64)
-def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """(first, second): every pair i < j of n robots in rps's order (cached: the same every tick)."""
-    first, second = np.triu_indices(n, 1)
-    first.setflags(write=False), second.setflags(write=False)
-    return first, second
-
-
-def _distance_gradient(offsets: np.ndarray, input_maps: np.ndarray | None) -> np.ndarray:
-    """d|e|^2/du for each row: 2 e^T G, (P, 2). offsets e (2, P); input_maps G (P, 2, 2) maps a robot's
-    decision variable to its point's velocity (None: the variable is the point's velocity)."""
-    gradient = 2.0 * offsets.T
-    if input_maps is None:
-        return gradient
-    return np.einsum("pk,pkl->pl", gradient, input_maps)
-
-
-def _squared_norms(offsets: np.ndarray) -> np.ndarray:
-    """|e|^2 of each column of offsets (2, P), (P,) (by hand: einsum costs ~5 us on arrays this small)."""
-    return offsets[0] * offsets[0] + offsets[1] * offsets[1]
-
-
-def _barrier_bound(offsets: np.ndarray, barrier_gain: float, safety_radius: float) -> np.ndarray:
-    """gain * h^3 with h = |e|^2 - R^2 for offsets e (2, P): the allowed rate of approach, (P,)."""
-    h = _squared_norms(offsets) - safety_radius**2
-    return barrier_gain * h**3
-
-
-def _pair_rows(points: np.ndarray, input_maps: np.ndarray | None, barrier_gain: float,
-               safety_radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """Rows -dh/dt <= gain h^3 for every pair i < j (rps's order) of points (2, N).
-
-    Returns coefficients (P, 4) on [u_i, u_j] and bounds (P,), P = N(N-1)/2.
-    """
-    first, second = _pairs(points.shape[1])
-    offsets = points[:, first] - points[:, second]
-    if input_maps is None:
-        gradient = 2.0 * offsets.T
-        coefficients = np.hstack((-gradient, gradient))
-    else:  # [-2 e^T G_i, 2 e^T G_j]: both robots of every pair in one gather; e^T G summed by hand
-        maps = input_maps[_pair_robots(points.shape[1])]  # (P, 2, 2, 2); einsum costs ~10x on arrays this small
-        coefficients = (2.0 * offsets[0])[:, None, None] * maps[:, :, 0] + (2.0 * offsets[1])[:, None, None] * maps[:, :, 1]
-        coefficients[:, 0] *= -1.0
-        coefficients = coefficients.reshape(-1, 4)
-    return coefficients, _barrier_bound(offsets, barrier_gain, safety_radius)
-
-
-@functools.lru_cache(maxsize=64)
-def _pair_robots(n: int) -> np.ndarray:
-    """(P, 2) [i, j] of every pair i < j of n robots (_pairs, stacked for one gather)."""
-    robots = np.stack(_pairs(n), axis=1)
-    robots.setflags(write=False)
-    return robots
-
-
-def _boundary_rows(gaps: np.ndarray, input_maps: np.ndarray | None,
-                   barrier_gain: float) -> tuple[np.ndarray, np.ndarray]:
-    """rps's four rows per robot keeping its point inside the rectangle shrunk by R/2, from the
-    point's gaps (N, 4) to the sides (_boundary_gaps).
-
-    Row +y reads  dy/dt <= 0.4 gain (y_max - R/2 - y)^3, and likewise -y, +x, -x.
-    Returns coefficients (N, 4, 2) on u_k and bounds (N, 4).
-    """
-    if input_maps is None:
-        coefficients = np.broadcast_to(_BOUNDARY_DIRECTIONS, (gaps.shape[0], 4, 2))
-    else:  # dir^T G for dir = +-e_y, +-e_x: G's rows, signed (a gather, not a product with zeros)
-        coefficients = input_maps[:, _GAP_AXES] * _BOUNDARY_SIGNS
-    return coefficients, 0.4 * barrier_gain * gaps**3
-
-
 def _shrunk_sides(boundary_points, safety_radius: float) -> np.ndarray:
     """(4,) [y_max - R/2, -y_min - R/2, x_max - R/2, -x_min - R/2] of boundary_points [x_min, x_max, y_min, y_max]."""
     x_min, x_max, y_min, y_max = np.asarray(boundary_points, dtype=float)
@@ -163,15 +94,91 @@ def _shrunk_sides(boundary_points, safety_radius: float) -> np.ndarray:
     return np.array([y_max - margin, -y_min - margin, x_max - margin, -x_min - margin])
 
 
-# +y, -y, +x, -x sides: the coordinate each gap reads and its sign (gap = side - y, side + y, ...)
-_GAP_AXES = np.array([1, 1, 0, 0])
-_GAP_SIGNS = np.array([-1.0, 1.0, -1.0, 1.0])
-_BOUNDARY_SIGNS = -_GAP_SIGNS[:, None]  # row +y of a robot is +(G's row y), row -y is -(G's row y), ...
+NO_SIDES = np.empty(0)  # no boundary rows
+NO_OBSTACLES = np.empty((2, 0))
+
+# _assemble_rows' verdict on u_hat
+FEASIBLE, NEEDS_SOLVE, NOT_FINITE = 0, 1, 2
 
 
-def _boundary_gaps(points: np.ndarray, sides: np.ndarray) -> np.ndarray:
-    """(N, 4) distance of points (2, N) to the +y, -y, +x, -x sides (_shrunk_sides): y_max - R/2 - y, ..."""
-    return sides + _GAP_SIGNS * points[_GAP_AXES].T
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _assemble_rows(points, input_maps, u, obstacles, sides, disturbance, barrier_gain, safety_radius, box_limit,
+                   hessian_block, data, upper, q):
+    """Every non-box row of the certificate QP for points (2, N), written into data (its nonzeros, in
+    _FixedProblem's row-major order) and upper (its bounds); q = -H u; returns FEASIBLE if u (2N,)
+    satisfies every row and |u| <= box_limit, NEEDS_SOLVE if not, NOT_FINITE if any number is nan or inf.
+
+    input_maps (N, 2, 2): G_k maps robot k's 2 decision variables u_k to its point's velocity (identity
+    for single integrators). With e = p_i - p_j and h = |e|^2 - R^2:
+      pair rows, i < j in rps's order:  [-2 e^T G_i, 2 e^T G_j] . [u_i, u_j] <= gain h^3 - d |a|_1
+      obstacle rows, robot-major:        -2 e^T G_k . u_k <= gain h^3 - d |a|_1   (e = p_k - obstacle)
+      boundary rows, +y -y +x -x:        dir^T G_k . u_k <= 0.4 gain gap^3        (gap = side -+ p_k)
+    d is the wheel disturbance (0 but for the robust certificate: the worst box corner); collision rows
+    are then divided by their norm (same feasible set), boundary rows are kept as rps writes them.
+    """
+    n = points.shape[1]
+    radius2 = safety_radius * safety_radius
+    total = 0.0  # sum of every number read or written: nan or inf anywhere makes it so
+    feasible = True
+    nonzero, row = 0, 0
+    for i in range(n):
+        for j in range(i + 1, n):
+            ex, ey = points[0, i] - points[0, j], points[1, i] - points[1, j]
+            h = ex * ex + ey * ey - radius2
+            a0 = -2.0 * (ex * input_maps[i, 0, 0] + ey * input_maps[i, 1, 0])
+            a1 = -2.0 * (ex * input_maps[i, 0, 1] + ey * input_maps[i, 1, 1])
+            a2 = 2.0 * (ex * input_maps[j, 0, 0] + ey * input_maps[j, 1, 0])
+            a3 = 2.0 * (ex * input_maps[j, 0, 1] + ey * input_maps[j, 1, 1])
+            bound = barrier_gain * h * h * h - disturbance * (abs(a0) + abs(a1) + abs(a2) + abs(a3))
+            norm = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3)
+            scale = 1.0 / norm if norm > 1e-12 else 1.0
+            data[nonzero], data[nonzero + 1] = a0 * scale, a1 * scale
+            data[nonzero + 2], data[nonzero + 3] = a2 * scale, a3 * scale
+            upper[row] = bound * scale
+            value = (data[nonzero] * u[2 * i] + data[nonzero + 1] * u[2 * i + 1]
+                     + data[nonzero + 2] * u[2 * j] + data[nonzero + 3] * u[2 * j + 1])
+            feasible &= value <= upper[row]
+            total += value + upper[row]
+            nonzero += 4
+            row += 1
+    for k in range(n):
+        for m in range(obstacles.shape[1]):
+            ex, ey = points[0, k] - obstacles[0, m], points[1, k] - obstacles[1, m]
+            h = ex * ex + ey * ey - radius2
+            a0 = -2.0 * (ex * input_maps[k, 0, 0] + ey * input_maps[k, 1, 0])
+            a1 = -2.0 * (ex * input_maps[k, 0, 1] + ey * input_maps[k, 1, 1])
+            bound = barrier_gain * h * h * h - disturbance * (abs(a0) + abs(a1))
+            norm = math.sqrt(a0 * a0 + a1 * a1)
+            scale = 1.0 / norm if norm > 1e-12 else 1.0
+            data[nonzero], data[nonzero + 1] = a0 * scale, a1 * scale
+            upper[row] = bound * scale
+            value = data[nonzero] * u[2 * k] + data[nonzero + 1] * u[2 * k + 1]
+            feasible &= value <= upper[row]
+            total += value + upper[row]
+            nonzero += 2
+            row += 1
+    if sides.size:
+        for k in range(n):
+            for side in range(4):  # +y, -y, +x, -x: dir^T G_k is G_k's row y or x, signed
+                axis = 1 if side < 2 else 0
+                sign = 1.0 if side % 2 == 0 else -1.0
+                gap = sides[side] - sign * points[axis, k]
+                data[nonzero], data[nonzero + 1] = sign * input_maps[k, axis, 0], sign * input_maps[k, axis, 1]
+                upper[row] = 0.4 * barrier_gain * gap * gap * gap
+                value = data[nonzero] * u[2 * k] + data[nonzero + 1] * u[2 * k + 1]
+                feasible &= value <= upper[row]
+                total += value + upper[row]
+                nonzero += 2
+                row += 1
+    for k in range(n):
+        u0, u1 = u[2 * k], u[2 * k + 1]
+        feasible &= abs(u0) <= box_limit and abs(u1) <= box_limit
+        q[2 * k] = -(hessian_block[0, 0] * u0 + hessian_block[0, 1] * u1)
+        q[2 * k + 1] = -(hessian_block[1, 0] * u0 + hessian_block[1, 1] * u1)
+        total += u0 + u1
+    if not math.isfinite(total):  # our rows are < 1e7: a finite total means every number was finite
+        return NOT_FINITE
+    return FEASIBLE if feasible else NEEDS_SOLVE
 
 
 # ---------------------------------------------------------------------------------------------
@@ -251,34 +258,20 @@ class _FixedProblem:
             own_columns(obstacle_robot), own_columns(boundary_robot), np.arange(self.n_box),
         ))
         self.A, self.order = _csc_pattern(self.rows, self.cols, (self.n_rows, self.n_vars))
-        n_general_nonzeros = self.rows.size - self.n_box
-        # where each non-box row starts in our row-major data vector (for np.add.reduceat)
-        self.row_starts = np.flatnonzero(np.diff(self.rows[:n_general_nonzeros], prepend=-1))
-        self.general_cols = self.cols[:n_general_nonzeros]
         self.box_limit = box_limit
         self.lower = np.full(self.n_rows, -np.inf)
-        self.upper_box = np.array([]) if box_limit is None else np.full(self.n_box, box_limit)
-        self.box_data = np.ones(self.n_box)  # the box rows' coefficients (identity)
         if box_limit is not None:
             self.lower[self.n_rows - self.n_box:] = -box_limit
         self.hessian = sp.kron(sp.identity(n_robots), sp.csc_matrix(2.0 * cost_block), format="csc")
         self.hessian_block = 2.0 * np.asarray(cost_block, dtype=float)
         self.slack_penalty = SLACK_WEIGHT * np.trace(cost_block) / 2
+        # _assemble_rows writes the non-box part of these every call; the box rows' part is fixed
+        self.data = np.ones(self.rows.size)  # the box rows' coefficients: identity
+        self.upper = np.full(self.n_rows, np.inf if box_limit is None else box_limit)
+        self.q = np.empty(self.n_vars)
         self.solver: _Solver | None = None
         self.slack_solver: _Solver | None = None
         self._slack_order: np.ndarray | None = None
-
-    def row_values(self, data: np.ndarray, u_flat: np.ndarray) -> np.ndarray:
-        """a_r . u of every non-box row: the sparse product A u summed in its own order (by column),
-        so each value is bit for bit A @ u (up to the sign of a zero), without rebuilding A."""
-        return np.add.reduceat(data[: self.general_cols.size] * u_flat[self.general_cols], self.row_starts)
-
-    def linear_cost(self, u_flat: np.ndarray) -> np.ndarray:
-        """q = -H u_hat for the block-diagonal H, in the sparse product's order (from 0.0, column by
-        column), so q is bit for bit -(self.hessian @ u_flat)."""
-        u = u_flat.reshape(-1, 2)
-        h = self.hessian_block
-        return -(0.0 + u[:, :1] * h[:, 0] + u[:, 1:] * h[:, 1]).ravel()
 
     def solve(self, data: np.ndarray, upper: np.ndarray, q: np.ndarray) -> np.ndarray | None:
         """The exact optimum (n_vars,) for row data (nonzeros in our order) and upper bounds, or None."""
@@ -320,64 +313,46 @@ class _FixedProblem:
 class _SafetyQP:
     """min sum_k (u_k - u_hat_k)^T W (u_k - u_hat_k) under collision, boundary and box rows.
 
-    One per certificate callable: caches a _FixedProblem per (robot count, obstacle count) and
-    counts outcomes in `stats`.
+    One per certificate callable: holds the row constants (gain, radius, boundary sides, wheel
+    disturbance, box), caches a _FixedProblem per (robot count, obstacle count) and counts outcomes
+    in `stats`.
     """
 
-    def __init__(self, cost_block: np.ndarray, box_limit: float | None = None):
+    def __init__(self, cost_block: np.ndarray, barrier_gain: float, safety_radius: float,
+                 sides: np.ndarray = NO_SIDES, disturbance: float = 0.0, box_limit: float | None = None):
         self.cost_block = np.asarray(cost_block, dtype=float)
-        self.box_limit = box_limit
+        self.barrier_gain, self.safety_radius = float(barrier_gain), float(safety_radius)
+        self.sides, self.disturbance, self.box_limit = sides, float(disturbance), box_limit
         self.stats = CertificateStats()
         self._problems: dict[tuple[int, int], _FixedProblem] = {}
 
-    def count_screened(self) -> None:
-        """A caller proved, without calling the QP, that u_hat satisfies every row (and returns it)."""
+    def __call__(self, u_hat: np.ndarray, points: np.ndarray, input_maps: np.ndarray,
+                 obstacles: np.ndarray = NO_OBSTACLES) -> tuple[np.ndarray, str]:
+        """Filter u_hat (2, N) for points (2, N) whose velocities are input_maps (N, 2, 2) @ u_k, with
+        obstacle points (2, M). Returns (u (2, N), outcome), outcome one of 'skipped', 'solved', 'slack', 'failed'."""
         self.stats.calls += 1
-        self.stats.skipped_feasible += 1
-
-    def __call__(self, u_hat: np.ndarray, collision_coefficients: list[np.ndarray],
-                 collision_bounds: list[np.ndarray], boundary_coefficients: np.ndarray | None = None,
-                 boundary_bounds: np.ndarray | None = None, n_obstacles: int = 0) -> tuple[np.ndarray, str]:
-        """Filter u_hat (2, N). collision_* are [pair rows (P, 4), (P,)] and optionally
-        [obstacle rows (N*M, 2), (N*M,)]; boundary_* are (N, 4, 2), (N, 4) or None.
-        Returns (u (2, N), outcome) with outcome one of 'skipped', 'solved', 'slack', 'failed'."""
-        self.stats.calls += 1
-        n_robots = u_hat.shape[1]
-        u_flat = u_hat.T.ravel()  # [u_1x, u_1y, u_2x, ...]: robot k owns entries 2k, 2k+1
-        coefficients, bounds = [], []
-        for c, b in zip(collision_coefficients, collision_bounds):
-            if len(b):  # a lone robot has no pair rows: empty blocks add nothing to the problem
-                c = c.reshape(len(b), -1)
-                # unit-norm collision rows: same feasible set; tolerance and slack in units of u
-                norms = np.sqrt(np.add.reduce(c * c, axis=1))  # np.linalg.norm(c, axis=1), without its checks
-                scale = np.where(norms > 1e-12, 1.0 / np.maximum(norms, 1e-12), 1.0)
-                coefficients.append((c * scale[:, None]).ravel()), bounds.append(b * scale)
-        if boundary_coefficients is not None:
-            coefficients.append(np.ravel(boundary_coefficients)), bounds.append(np.ravel(boundary_bounds))
+        n_robots, n_obstacles = u_hat.shape[1], obstacles.shape[1]
         problem = self._problems.get((n_robots, n_obstacles))
         if problem is None:
-            rows_per_robot = 0 if boundary_coefficients is None else 4
-            problem = _FixedProblem(n_robots, n_obstacles, rows_per_robot, self.box_limit, self.cost_block)
+            problem = _FixedProblem(n_robots, n_obstacles, 4 if self.sides.size else 0, self.box_limit,
+                                    self.cost_block)
             self._problems[(n_robots, n_obstacles)] = problem
-        coefficients.append(problem.box_data)
-        row_data = np.concatenate(coefficients)
-        upper = np.concatenate(bounds)
-        if not np.isfinite(row_data.sum() + upper.sum() + u_flat.sum()):  # a nan or inf anywhere makes the sum one (our rows are < 1e7)
+        u_flat = np.ascontiguousarray(u_hat.T, dtype=float).ravel()  # [u_1x, u_1y, u_2x, ...]: robot k owns 2k, 2k+1
+        verdict = _assemble_rows(np.ascontiguousarray(points, dtype=float), np.ascontiguousarray(input_maps, dtype=float),
+                                 u_flat, np.ascontiguousarray(obstacles, dtype=float), self.sides, self.disturbance,
+                                 self.barrier_gain, self.safety_radius,
+                                 np.inf if self.box_limit is None else self.box_limit,
+                                 problem.hessian_block, problem.data, problem.upper, problem.q)
+        if verdict == NOT_FINITE:
             self.stats.failed += 1
             return np.zeros_like(u_hat, dtype=float), "failed"
-
-        # Exactness shortcut: if u_hat satisfies every row, the zero-cost point u_hat is the optimum.
-        box_ok = self.box_limit is None or np.abs(u_flat).max() <= self.box_limit
-        if box_ok and (problem.row_values(row_data, u_flat) <= upper).all():
+        if verdict == FEASIBLE:  # u_hat satisfies every row: the zero-cost point is the optimum
             self.stats.skipped_feasible += 1
             return np.array(u_hat, dtype=float), "skipped"
-
-        upper_all = np.concatenate((upper, problem.upper_box))
-        q = problem.linear_cost(u_flat)
-        solution = problem.solve(row_data, upper_all, q)
+        solution = problem.solve(problem.data, problem.upper, problem.q)
         outcome = "solved"
         if solution is None:
-            solution = problem.solve_with_slack(row_data, upper_all, q)
+            solution = problem.solve_with_slack(problem.data, problem.upper, problem.q)
             outcome = "slack"
         if solution is None:
             self.stats.failed += 1
@@ -387,6 +362,14 @@ class _SafetyQP:
         else:
             self.stats.slack_used += 1
         return solution.reshape(n_robots, 2).T.copy(), outcome
+
+
+@functools.lru_cache(maxsize=64)
+def _identity_maps(n: int) -> np.ndarray:
+    """(n, 2, 2) identities: a single integrator's decision variable is its point's velocity (cached)."""
+    maps = np.ascontiguousarray(np.broadcast_to(np.eye(2), (n, 2, 2)))
+    maps.setflags(write=False)
+    return maps
 
 
 # ---------------------------------------------------------------------------------------------
@@ -403,15 +386,13 @@ def _check_certificate_arguments(barrier_gain, safety_radius, magnitude_limit=0.
 
 def _single_integrator_certificate(barrier_gain, safety_radius, magnitude_limit, boundary_points):
     _check_certificate_arguments(barrier_gain, safety_radius, magnitude_limit)
-    sides = None if boundary_points is None else _shrunk_sides(boundary_points, safety_radius)
-    qp = _SafetyQP(cost_block=np.eye(2))
+    sides = NO_SIDES if boundary_points is None else _shrunk_sides(boundary_points, safety_radius)
+    qp = _SafetyQP(np.eye(2), barrier_gain, safety_radius, sides)
 
     def f(dxi, x):
         """dxi (2, N) m/s nominal velocities, x (2, N) m positions -> (2, N) m/s safe velocities."""
         dxi = limit_magnitude(dxi, magnitude_limit)
-        pair_coefficients, pair_bounds = _pair_rows(x, None, barrier_gain, safety_radius)
-        boundary = (None, None) if sides is None else _boundary_rows(_boundary_gaps(x, sides), None, barrier_gain)
-        return qp(dxi, [pair_coefficients], [pair_bounds], *boundary)[0]
+        return qp(dxi, x[:2], _identity_maps(dxi.shape[1]))[0]
 
     f.stats = qp.stats
     return f
@@ -474,72 +455,28 @@ def _differential_drive_certificate(disturbance, wheel_vel_limit, base_length, w
     if not (disturbance >= 0 and wheel_vel_limit > 0 and base_length > 0 and wheel_radius > 0 and projection_distance > 0):
         raise ValueError("disturbance must be >= 0; wheel_vel_limit, base_length, wheel_radius, "
                          "projection_distance must be positive")
-    sides = None if boundary_points is None else _shrunk_sides(boundary_points, safety_radius)
+    sides = NO_SIDES if boundary_points is None else _shrunk_sides(boundary_points, safety_radius)
     l = projection_distance
     wheels_to_unicycle = np.array([[wheel_radius / 2, wheel_radius / 2],
                                    [-wheel_radius / base_length, wheel_radius / base_length]])  # D
     unicycle_to_wheels = np.linalg.inv(wheels_to_unicycle)
     weighted = np.diag([1.0, l]) @ wheels_to_unicycle  # (v - v_hat)^2 + l^2 (w - w_hat)^2 in wheel speeds
-    qp = _SafetyQP(cost_block=weighted.T @ weighted, box_limit=float(wheel_vel_limit))
+    # rows read -h_dot <= gain h^3 + min over the wheel disturbance box corners (+-d, +-d) of h_dot . delta
+    qp = _SafetyQP(weighted.T @ weighted, barrier_gain, safety_radius, sides, disturbance=disturbance,
+                   box_limit=float(wheel_vel_limit))
     wheel_inside_limit = wheel_vel_limit * (1 - 1e-9)
 
-    # Exact screening. A row a . phi <= b holds for every phi in the wheel box |phi| <= L (L the wheel
-    # limit) iff L |a|_1 <= b. With G_k = M_k D = R(theta_k) diag(1, l) D and e' = R(theta_k)^T e,
-    # |e^T G_k|_1 = max(r |e'_1|, 2 r l |e'_2| / base) <= r kappa |e|, kappa = max(1, 2 l / base). So
-    #   a pair row (a = [-2 e^T G_i, 2 e^T G_j], b = gain h^3 - d |a|_1) holds on the whole box
-    #   if (L + d) 4 r kappa |e| <= gain h^3, h > 0;
-    #   a boundary row (a = dir^T G_k, |dir| = 1, b = 0.4 gain gap^3) if L r kappa <= 0.4 gain gap^3.
-    # If every row passes and u_hat is in the box, u_hat is feasible: it is the optimum (cost 0), and
-    # the full check would have said so too. SCREEN_MARGIN dwarfs the ~1e-15 relative rounding of
-    # the full check, so a screened row also passes it in floating point.
-    kappa = max(1.0, 2 * l / base_length)
-    pair_reach = (wheel_vel_limit + disturbance) * 4 * wheel_radius * kappa * (1 + SCREEN_MARGIN)
-    boundary_reach = wheel_vel_limit * wheel_radius * kappa * (1 + SCREEN_MARGIN)
-
-    def may_bind(points: np.ndarray, gaps: np.ndarray | None) -> bool:
-        """False only if no pair or boundary row can bind anywhere in the wheel box (bound above)."""
-        # (the left sides are positive, so each test also requires gap > 0, h > 0)
-        if gaps is not None and not (boundary_reach <= 0.4 * barrier_gain * gaps**3).all():
-            return True
-        first, second = _pairs(points.shape[1])
-        offsets = points[:, first] - points[:, second]
-        distance2 = _squared_norms(offsets)
-        return not (pair_reach * np.sqrt(distance2) <= barrier_gain * (distance2 - safety_radius**2)**3).all()
-
-    def with_worst_disturbance(coefficients, bounds):
-        # rows read -h_dot <= gain h^3 + min over the box corners (+-d, +-d) of h_dot . delta
-        return coefficients, bounds - disturbance * np.abs(coefficients).sum(axis=1)
-
-    def robust_barriers(dxu, x, obstacles=np.empty(0), *, screening=True):
-        """dxu (2, N) [v; w] nominal, x (3, N) poses, obstacles (2, M) m points -> (2, N) safe [v; w].
-
-        screening=False builds and checks every row even when none can bind (the reference for tests)."""
+    def robust_barriers(dxu, x, obstacles=NO_OBSTACLES):
+        """dxu (2, N) [v; w] nominal, x (3, N) poses, obstacles (2, M) m points -> (2, N) safe [v; w]."""
         n_robots = dxu.shape[1]
         cos_h, sin_h = np.cos(x[2]), np.sin(x[2])
         points = x[:2] + l * np.array((cos_h, sin_h))
-        wheels_hat = unicycle_to_wheels @ dxu
-        n_obstacles = obstacles.shape[1] if obstacles.size else 0
-        gaps = None if sides is None else _boundary_gaps(points, sides)
-        if (screening and not n_obstacles and (np.abs(wheels_hat) <= wheel_vel_limit).all()
-                and not may_bind(points, gaps)):
-            qp.count_screened()
-            return np.array(dxu, dtype=float)
         # G_k = M_k D maps robot k's wheel speeds to its projected point's velocity
         rotations = np.empty((n_robots, 2, 2))
         rotations[:, 0, 0], rotations[:, 0, 1] = cos_h, -l * sin_h
         rotations[:, 1, 0], rotations[:, 1, 1] = sin_h, l * cos_h
-        input_maps = rotations @ wheels_to_unicycle
-        coefficients, bounds = [], []
-        c, b = with_worst_disturbance(*_pair_rows(points, input_maps, barrier_gain, safety_radius))
-        coefficients.append(c), bounds.append(b)
-        if n_obstacles:
-            robot = np.repeat(np.arange(n_robots), n_obstacles)
-            offsets = points[:, robot] - np.tile(obstacles, n_robots)
-            c, b = with_worst_disturbance(-_distance_gradient(offsets, input_maps[robot]),
-                                          _barrier_bound(offsets, barrier_gain, safety_radius))
-            coefficients.append(c), bounds.append(b)
-        boundary = (None, None) if gaps is None else _boundary_rows(gaps, input_maps, barrier_gain)
-        wheels, outcome = qp(wheels_hat, coefficients, bounds, *boundary, n_obstacles=n_obstacles)
+        obstacles = obstacles if obstacles.size else NO_OBSTACLES
+        wheels, outcome = qp(unicycle_to_wheels @ dxu, points, rotations @ wheels_to_unicycle, obstacles)
         if outcome == "skipped":
             return np.array(dxu, dtype=float)  # exactly the nominal command, no round trip through D
         # the solver may end 1e-9 over an active wheel limit; keep the round trip through (v, w) and

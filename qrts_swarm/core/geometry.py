@@ -1,4 +1,6 @@
-"""Vectorised planar segment geometry: ray casting, point-in-polygon, point-to-polyline distance.
+"""Vectorised planar segment geometry: point-in-polygon, point-to-polyline distance, segment crossings.
+
+(The sensors' ray casting is a compiled loop in qrts_swarm.core.sensors.)
 
 Segments are rows [x1, y1, x2, y2] of an (S, 4) array; a closed polyline is a (K, 2) array of
 vertices whose last vertex joins the first (the first point is not repeated). Points are given
@@ -15,47 +17,6 @@ def polyline_segments(vertices: np.ndarray) -> np.ndarray:
     """The (K, 4) segments [x1, y1, x2, y2] of the closed polyline `vertices` (K, 2)."""
     vertices = np.asarray(vertices, dtype=float)
     return np.hstack([vertices, np.roll(vertices, -1, axis=0)])
-
-
-def ray_endpoints(segments: np.ndarray) -> np.ndarray:
-    """(2, 2S) layout of segments (S, 4) for ray_distances: rows [y; x], columns all starts then all ends."""
-    endpoints = np.ascontiguousarray(segments[:, [1, 0, 3, 2]].reshape(-1, 2, 2).transpose(2, 1, 0).reshape(2, -1))
-    endpoints.setflags(write=False)
-    return endpoints
-
-
-def ray_distances(origins: np.ndarray, angles: np.ndarray, segments: np.ndarray,
-                  endpoints: np.ndarray | None = None) -> np.ndarray:
-    """Distance from each ray's origin to its first crossing with any segment, inf if none.
-
-    origins (2, N) m (extra rows, e.g. a pose's heading, are ignored); angles (N, K) rad, absolute
-    ray directions (robot n's K rays share its origin); segments (S, 4); endpoints: ray_endpoints(
-    segments), precomputed by the caller to save its cost (Track caches it). Returns (N, K) m.
-    A ray through a segment's end point counts as a crossing; a ray along a segment does not (it
-    meets the neighbouring segments at their shared vertices).
-    """
-    if endpoints is None:
-        endpoints = ray_endpoints(segments)
-    count = endpoints.shape[1] // 2
-    # relative endpoints (N, 2, 2S): [y - oy; x - ox]
-    relative = endpoints - origins[1::-1, :, None].transpose(1, 0, 2)
-    # ray direction as [cos a, -sin a] (cos(a + pi/2) = -sin a), so that one batched matmul gives
-    # side = d x (endpoint - o), the signed distance of every endpoint from every ray's line
-    direction = np.cos(angles[..., None] + _QUARTER_TURN)  # (N, K, 2)
-    side = direction @ relative  # (N, K, 2S)
-    side_start, side_end = side[..., :count], side[..., count:]
-    # o + s d = p + t e: s = ((p - o) x (q - o)) / (d x e), and d x e = side_end - side_start;
-    # one multiply of the starts [ry; rx] by the ends [rx; ry] gives both products of the cross
-    products = relative[:, :, :count] * relative[:, ::-1, count:]  # (N, 2, S)
-    area = products[:, 1] - products[:, 0]  # rx_start * ry_end - ry_start * rx_end, (N, S)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = area[:, None, :] / (side_end - side_start)  # parallel: inf or nan, rejected below
-    hit = side_start * side_end <= 0.0  # endpoints on opposite sides ...
-    hit &= s >= 0.0  # ... and ahead of o (nan fails)
-    return np.minimum.reduce(s, axis=-1, where=hit, initial=np.inf)
-
-
-_QUARTER_TURN = np.array([0.0, np.pi / 2])
 
 
 def crossing_edges(edges: np.ndarray) -> np.ndarray:

@@ -43,7 +43,6 @@ class Track:
 
     inner (K, 2), outer (M, 2): vertices in metres, the first point not repeated.
     segments (K + M, 4): both borders as [x1, y1, x2, y2] rows (inner first), computed once;
-    ray_endpoints: geometry.ray_endpoints(segments), the layout read_sensors casts rays against;
     crossing_edges: geometry.crossing_edges(segments), the layout contains tests points against.
     """
 
@@ -51,7 +50,6 @@ class Track:
     inner: np.ndarray
     outer: np.ndarray
     segments: np.ndarray = field(init=False, repr=False)
-    ray_endpoints: np.ndarray = field(init=False, repr=False)
     crossing_edges: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -61,7 +59,6 @@ class Track:
             np.vstack([geometry.polyline_segments(self.inner), geometry.polyline_segments(self.outer)]))
         segments.setflags(write=False)
         object.__setattr__(self, "segments", segments)
-        object.__setattr__(self, "ray_endpoints", geometry.ray_endpoints(segments))
         object.__setattr__(self, "crossing_edges", geometry.crossing_edges(segments))
 
     def contains(self, xy: np.ndarray) -> np.ndarray:
