@@ -15,6 +15,9 @@ create_uni_barrier_certificate2) filters every robot's command, so no pair colli
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
 from qrts_swarm.core.certificates import (CertificateStats,
@@ -25,10 +28,18 @@ from qrts_swarm.core.controllers import create_si_position_controller, create_si
 
 def nearby_robots(poses: np.ndarray, distance: float = 0.3) -> np.ndarray:
     """(N,) bool: True where another robot's centre is closer than `distance` m. poses (3, N) or (2, N)."""
-    offsets = poses[:2, :, None] - poses[:2, None, :]  # (2, N, N)
-    close = np.hypot(offsets[0], offsets[1]) < distance
-    close.ravel()[::close.shape[0] + 1] = False  # the diagonal: a robot is not near itself
-    return np.logical_or.reduce(close, axis=1)
+    return _nearby_robots(np.ascontiguousarray(poses[:2], dtype=float), float(distance))
+
+
+@numba.njit(cache=True, nogil=True)
+def _nearby_robots(xy, distance):
+    n = xy.shape[1]
+    nearby = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        for j in range(i + 1, n):
+            if math.hypot(xy[0, i] - xy[0, j], xy[1, i] - xy[1, j]) < distance:
+                nearby[i] = nearby[j] = True
+    return nearby
 
 
 class CollisionAvoidance:

@@ -16,9 +16,10 @@ no offset, which is RobotConfig(collision_distance=0.11, collision_offset=0.0).
 
 from __future__ import annotations
 
-import functools
+import math
 from dataclasses import asdict, dataclass
 
+import numba
 import numpy as np
 
 from qrts_swarm.core.config import RobotConfig
@@ -50,31 +51,26 @@ def clip_wheel_speeds(velocities: np.ndarray, robot: RobotConfig) -> tuple[np.nd
     velocities (2, N) [v m/s; w rad/s] -> (clipped (2, N), actuator_violation (N,) bool), where the
     violation flags a robot whose commanded wheel speed exceeds the limit (rps `_validate`).
     """
-    r, l, limit = robot.wheel_radius, robot.base_length, robot.max_wheel_speed
-    v, w = velocities[0], velocities[1]
-    # rps _uni_to_diff, same operation order so the flags agree with rps bit for bit, both wheels in
-    # one (2, N) array: row 0 left 2v - lw, row 1 right 2v + lw (x - (-y) is exactly x + y)
-    phi = 2 * v - _LEFT_RIGHT * (l * w)
-    phi *= 1 / (2 * r)
-    magnitude = np.abs(phi)
-    violation = np.fmax(magnitude[0], magnitude[1]) > limit  # either wheel over (fmax: a NaN wheel is not)
-    np.minimum(np.maximum(phi, -limit, out=phi), limit, out=phi)  # np.clip, without its wrapper
-    # rps _diff_to_uni: row 0 r/2 (left + right), row 1 r/l (right - left)
-    clipped = phi + _LEFT_RIGHT * phi[::-1]
-    clipped *= _diff_to_uni_scale(r, l)
+    return _clip_wheel_speeds(np.ascontiguousarray(velocities, dtype=float), robot.wheel_radius, robot.base_length,
+                              robot.max_wheel_speed)
+
+
+@numba.njit(cache=True, nogil=True)
+def _clip_wheel_speeds(velocities, r, l, limit):
+    # rps _uni_to_diff and _diff_to_uni, in rps's operation order, so the flags and speeds agree with
+    # rps bit for bit (a compiled loop: the same IEEE operations as numpy's, without its per-call cost)
+    n = velocities.shape[1]
+    clipped = np.empty((2, n))
+    violation = np.empty(n, dtype=np.bool_)
+    to_wheel = 1 / (2 * r)
+    for k in range(n):
+        v, w = velocities[0, k], velocities[1, k]
+        left, right = (2 * v - l * w) * to_wheel, (2 * v + l * w) * to_wheel
+        violation[k] = np.fmax(abs(left), abs(right)) > limit  # either wheel over (fmax: a NaN wheel is not)
+        left, right = np.minimum(np.maximum(left, -limit), limit), np.minimum(np.maximum(right, -limit), limit)
+        clipped[0, k] = (left + right) * (r / 2)
+        clipped[1, k] = (right - left) * (r / l)
     return clipped, violation
-
-
-_LEFT_RIGHT = np.array([[1.0], [-1.0]])  # (2, 1) signs of the left and right wheel rows
-_LEFT_RIGHT.setflags(write=False)
-
-
-@functools.lru_cache(maxsize=64)
-def _diff_to_uni_scale(r: float, l: float) -> np.ndarray:
-    """(2, 1) column [r / 2; r / l] (cached: the same every tick)."""
-    scale = np.array([[r / 2], [r / l]])
-    scale.setflags(write=False)  # shared by every call
-    return scale
 
 
 def unicycle_step(poses: np.ndarray, velocities: np.ndarray, robot: RobotConfig) -> np.ndarray:
@@ -98,22 +94,6 @@ def unicycle_step(poses: np.ndarray, velocities: np.ndarray, robot: RobotConfig)
     return new
 
 
-@functools.lru_cache(maxsize=64)
-def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Every pair i < j of n robots (cached: the same every tick)."""
-    return np.triu_indices(n, 1)
-
-
-@functools.lru_cache(maxsize=64)
-def _arena_bounds(arena: tuple[float, float, float, float]) -> tuple[np.ndarray, np.ndarray]:
-    """(lower, upper) (2, 1) columns [x; y] of the arena (cached: the same every tick)."""
-    x_min, x_max, y_min, y_max = arena
-    lower, upper = np.array([[x_min], [y_min]], dtype=float), np.array([[x_max], [y_max]], dtype=float)
-    lower.setflags(write=False)  # shared by every call
-    upper.setflags(write=False)
-    return lower, upper
-
-
 def count_violations(poses: np.ndarray, robot: RobotConfig,
                      actuator_violation: np.ndarray | None = None) -> Violations:
     """The Robotarium's checks on one tick: poses (3, N) before the step, flags (N,) from clip_wheel_speeds.
@@ -123,17 +103,25 @@ def count_violations(poses: np.ndarray, robot: RobotConfig,
     <= collision_distance m apart; actuator: 1 if any robot's wheels were over the limit, else 0
     (rps counts ticks, not robots).
     """
-    xy, heading = poses[:2], poses[2]
-    lower, upper = _arena_bounds(robot.arena)
-    out = (xy < lower) | (xy > upper)  # (2, N): x, y out of range
-    boundary = np.count_nonzero(out[0] | out[1])
-    centres = np.empty((2, heading.shape[0]))  # rows cx, cy: each centre moved along its heading
-    np.cos(heading, out=centres[0])
-    np.sin(heading, out=centres[1])
-    centres *= robot.collision_offset
-    centres += xy
-    first, second = _pairs(heading.shape[0])
-    gaps = centres.take(first, axis=1) - centres.take(second, axis=1)  # (2, pairs)
-    collision = np.count_nonzero(np.hypot(gaps[0], gaps[1]) <= robot.collision_distance)
+    x_min, x_max, y_min, y_max = robot.arena
+    boundary, collision = _count_boundary_and_collisions(np.ascontiguousarray(poses, dtype=float), x_min, x_max,
+                                                         y_min, y_max, robot.collision_offset, robot.collision_distance)
     actuator = int(actuator_violation is not None and np.count_nonzero(actuator_violation) > 0)
-    return Violations(int(boundary), int(collision), actuator)
+    return Violations(boundary, collision, actuator)
+
+
+@numba.njit(cache=True, nogil=True)
+def _count_boundary_and_collisions(poses, x_min, x_max, y_min, y_max, offset, distance):
+    n = poses.shape[1]
+    boundary = 0
+    centres = np.empty((2, n))  # each centre moved `offset` along its heading
+    for k in range(n):
+        x, y = poses[0, k], poses[1, k]
+        boundary += x < x_min or x > x_max or y < y_min or y > y_max
+        centres[0, k] = math.cos(poses[2, k]) * offset + x
+        centres[1, k] = math.sin(poses[2, k]) * offset + y
+    collision = 0
+    for i in range(n):
+        for j in range(i + 1, n):
+            collision += math.hypot(centres[0, i] - centres[0, j], centres[1, i] - centres[1, j]) <= distance
+    return boundary, collision
