@@ -21,7 +21,8 @@ from click.testing import CliRunner
 
 from qrts_swarm.cli.main import cli
 from qrts_swarm.core.config import Config
-from qrts_swarm.core.sensors import read_sensors, sensor_states
+from qrts_swarm.core.sensors import read_sensors
+from qrts_swarm.core.state import sensor_states
 from qrts_swarm.core.state import encode_state
 from qrts_swarm.core.tracks import get_track
 from qrts_swarm.engine.run import run_inprocess
