@@ -44,9 +44,8 @@ distance (rps reuses a stale variable there).
 from __future__ import annotations
 
 import functools
-from dataclasses import asdict, dataclass
-
 import math
+from dataclasses import asdict, dataclass
 
 import numba
 import numpy as np
