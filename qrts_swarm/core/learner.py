@@ -87,24 +87,26 @@ class Learners:
         nearby = np.asarray(nearby, dtype=bool)
         lr = self.cfg.learning
         self.states = encode_state(sensor_states(distances, self.cfg.sensors), inside)
-        r, self.cases = reward(distances, inside, self.cfg.reward, self.cfg.sensors)
-        self.sees_nothing = ~np.isfinite(distances).any(axis=1)
+        r, self.cases = reward(distances, inside, self.cfg.reward, self.cfg.sensors, self.states)
+        self.sees_nothing = ~np.logical_or.reduce(np.isfinite(distances), axis=1)  # ufunc: no .any wrapper
 
         # nearby: hold reset; holding: count down. ~holding are nearby or deciding agents.
-        self.hold *= ~nearby
+        self.hold[nearby] = 0
         holding = self.hold > 0
         self.hold -= holding
         self.deciding = ~(nearby | holding)
         pending = self.pending_state
-        self.learning = self.deciding & (pending != NO_STATE) if training else np.zeros_like(self.deciding)
+        # a deciding agent learns its pending transition (none pending: already NO_STATE)
+        changed = np.where(self.deciding, pending, NO_STATE) if training else np.full_like(pending, NO_STATE)
+        self.learning = changed != NO_STATE
 
-        changed = np.where(self.learning, pending, NO_STATE)
         agents = self.learning.nonzero()[0]
         if agents.size:
-            qrts_update(self.q_local, q_swarm, pending[agents], self.pending_action[agents], r[agents],
+            qrts_update(self.q_local, q_swarm, changed[agents], self.pending_action[agents], r[agents],
                         self.states[agents], lr.alpha, lr.gamma, lr.beta, agents=agents)
         pending[~holding] = NO_STATE  # nearby: dropped; deciding: consumed, decide() sets the next one
-        self.rewards = np.where(holding, self.rewards, r)
+        np.copyto(r, self.rewards, where=holding)  # holding: the recorded reward repeats
+        self.rewards = r
         return changed
 
     def decide(self, q_swarm: np.ndarray, training: bool) -> np.ndarray:
@@ -132,15 +134,15 @@ class Learners:
         q_rows = qrts_blend(self.q_local[agents, s], swarm_rows, lr.beta)  # (K, 3) Q'_i(s_t)
 
         best = q_rows == np.maximum.reduce(q_rows, axis=1, keepdims=True)
+        # exploring: every action counts as best, so the same draw picks one uniformly
+        best |= (u[:, 0] < epsilon)[:, None]
         # ranks[:, k]: best actions among 0..k, the last column counts them all (cumsum, minus its wrapper)
         ranks = np.add.accumulate(best, axis=1, dtype=np.int64)
         n_best = ranks[:, -1]
         tie_pick = np.minimum((pick * n_best).astype(np.int64), n_best - 1)
-        greedy = (ranks > tie_pick[:, None]).argmax(axis=1)  # the tie_pick-th best action
-        uniform = np.minimum((pick * N_ACTIONS).astype(np.int64), N_ACTIONS - 1)
-        chosen = np.where(u[:, 0] < epsilon, uniform, greedy)
+        chosen = (ranks > tie_pick[:, None]).argmax(axis=1)  # the tie_pick-th best action
         far_away = self.sees_nothing[agents]
-        if lr.far_away_search and far_away.any():
+        if lr.far_away_search and np.count_nonzero(far_away):  # count_nonzero: .any() without its wrapper
             previous = self.actions[agents]
             other = (previous + 1 + np.minimum((pick * 2).astype(np.int64), 1)) % N_ACTIONS
             chosen = np.where(far_away, other, chosen)

@@ -56,11 +56,12 @@ def qrts_update(q_local: np.ndarray, q_swarm: np.ndarray, s: np.ndarray, a: np.n
     Returns the new values Q_i(s,a) (K,).
     """
     agents = _agents(agents, q_local.shape[0])
-    swarm_s, swarm_next = ((q_swarm[s, a], q_swarm.take(s_next, axis=0)) if q_swarm.ndim == 2
-                           else (q_swarm[agents, s, a], q_swarm[agents, s_next]))
-    blended_sa = qrts_blend(q_local[agents, s, a], swarm_s, beta)
-    blended_next = qrts_blend(q_local[agents, s_next], swarm_next, beta)
-    new = _bellman(blended_sa, blended_next, np.asarray(r, dtype=np.float64), alpha, gamma)
+    k = len(agents)
+    # rows s of every agent, then rows s': one gather per table and one blend for both
+    owners, rows = np.concatenate((agents, agents)), np.concatenate((s, s_next))
+    swarm_rows = q_swarm.take(rows, axis=0) if q_swarm.ndim == 2 else q_swarm[owners, rows]
+    blended = qrts_blend(q_local[owners, rows], swarm_rows, beta)  # (2K, 3)
+    new = _bellman(blended[np.arange(k), a], blended[k:], np.asarray(r, dtype=np.float64), alpha, gamma)
     q_local[agents, s, a] = new
     return new
 

@@ -70,7 +70,7 @@ class SwarmTable:
             self.view = q_local  # (A, S, 3): the caller's own tables, live
         elif self.mode == "p2p" and self.comm_range > 0:
             self.received = np.repeat(q_local[None], n_agents, axis=0)  # (A_receiver, A_sender, S, 3)
-            self.view = swarm_aggregate(np.moveaxis(self.received, 1, 0))  # (A, S, 3)
+            self.view = swarm_aggregate(self.received.swapaxes(0, 1))  # (A, S, 3)
         else:
             self.view = swarm_aggregate(q_local)  # (S, 3)
 
@@ -87,9 +87,10 @@ class SwarmTable:
             xy = poses[:2]
             in_range = np.hypot(xy[0][:, None] - xy[0], xy[1][:, None] - xy[1]) <= self.comm_range
             # a sender's new row reaches every receiver in range (and itself): one write per (receiver, sender)
-            receivers, k = in_range[:, senders].nonzero()
-            self.received[receivers, senders[k], rows[k]] = self.q_local[senders[k], rows[k]]
-            self.view[:, rows] = swarm_aggregate(np.moveaxis(self.received[:, :, rows], 1, 0))
+            receivers, k = in_range.take(senders, axis=1).nonzero()
+            sender, row = senders[k], rows[k]
+            self.received[receivers, sender, row] = self.q_local[sender, row]
+            self.view[:, rows] = swarm_aggregate(self.received.take(rows, axis=2).swapaxes(0, 1))  # eq. 3 over senders
         else:
             self.view[rows] = swarm_aggregate(self.q_local.take(rows, axis=1))  # take: q_local[:, rows], faster
 
