@@ -467,15 +467,10 @@ def _differential_drive_certificate(disturbance, wheel_vel_limit, base_length, w
 
     def robust_barriers(dxu, x, obstacles=NO_OBSTACLES):
         """dxu (2, N) [v; w] nominal, x (3, N) poses, obstacles (2, M) m points -> (2, N) safe [v; w]."""
-        n_robots = dxu.shape[1]
-        cos_h, sin_h = np.cos(x[2]), np.sin(x[2])
-        points = x[:2] + l * np.array((cos_h, sin_h))
-        # G_k = M_k D maps robot k's wheel speeds to its projected point's velocity
-        rotations = np.empty((n_robots, 2, 2))
-        rotations[:, 0, 0], rotations[:, 0, 1] = cos_h, -l * sin_h
-        rotations[:, 1, 0], rotations[:, 1, 1] = sin_h, l * cos_h
-        obstacles = obstacles if obstacles.size else NO_OBSTACLES
-        wheels, outcome = qp(unicycle_to_wheels @ dxu, points, rotations @ wheels_to_unicycle, obstacles)
+        wheels_hat, points, input_maps = _wheel_space(np.ascontiguousarray(dxu, dtype=float),
+                                                      np.ascontiguousarray(x, dtype=float), l,
+                                                      wheels_to_unicycle, unicycle_to_wheels)
+        wheels, outcome = qp(wheels_hat, points, input_maps, obstacles if obstacles.size else NO_OBSTACLES)
         if outcome == "skipped":
             return np.array(dxu, dtype=float)  # exactly the nominal command, no round trip through D
         # the solver may end 1e-9 over an active wheel limit; keep the round trip through (v, w) and
@@ -484,6 +479,23 @@ def _differential_drive_certificate(disturbance, wheel_vel_limit, base_length, w
 
     robust_barriers.stats = qp.stats
     return robust_barriers
+
+
+@numba.njit(cache=True, nogil=True)
+def _wheel_space(dxu, x, l, wheels_to_unicycle, unicycle_to_wheels):
+    """The robust certificate's inputs from commands dxu (2, N) and poses x (3, N): wheel speeds
+    D^-1 dxu (2, N), the points l ahead of the centres (2, N), and G_k = M_k D (N, 2, 2), which maps
+    robot k's wheel speeds to its point's velocity (M_k = [[cos, -l sin], [sin, l cos]])."""
+    n = x.shape[1]
+    wheels, points, maps = np.empty((2, n)), np.empty((2, n)), np.empty((n, 2, 2))
+    for k in range(n):
+        c, s = math.cos(x[2, k]), math.sin(x[2, k])
+        points[0, k], points[1, k] = x[0, k] + l * c, x[1, k] + l * s
+        for b in range(2):
+            maps[k, 0, b] = c * wheels_to_unicycle[0, b] - l * s * wheels_to_unicycle[1, b]
+            maps[k, 1, b] = s * wheels_to_unicycle[0, b] + l * c * wheels_to_unicycle[1, b]
+            wheels[b, k] = unicycle_to_wheels[b, 0] * dxu[0, k] + unicycle_to_wheels[b, 1] * dxu[1, k]
+    return wheels, points, maps
 
 
 def create_unicycle_differential_drive_barrier_certificate(max_num_obstacle_points=100, max_num_robots=30, disturbance=5,
