@@ -67,3 +67,22 @@ def test_bus_cases_are_formatted():
     text = bench.format_report(report)
     assert "p2p agents=8  bus       2" in text and "whole table 3979 B  ratio 8.8x" in text
     assert "agents=8  world 2.0 [1.0-3.0]" in text
+
+
+def test_tick_breakdown_phases_fit_in_the_tick_and_the_timers_are_removed():
+    from qrts_swarm.core.learner import Learners
+    from qrts_swarm.core.world import World
+    observe, step = Learners.observe, World.step
+    result = bench.bench_tick_breakdown(quick=True)
+    assert Learners.observe is observe and World.step is step  # the timing wrappers are gone
+    us = {case["phase"].strip(): case["us_per_tick"]["median"] for case in result["cases"]}
+    top = ["learner observe (state, reward, eq. 2)", "swarm table update (eq. 3)",
+           "learner decide (epsilon-greedy on Q')", "world step"]
+    assert all(us[phase] > 0 for phase in top)
+    assert sum(us[phase] for phase in top) <= us["tick (train wall time)"]  # phases are parts of the tick
+    inside_step = us["world observe (rays, inside, nearby)"] + us["avoidance + robust certificate"]
+    assert 0 < inside_step <= us["world step"]
+    assert 0 < us["OSQP update (matrix refactorisation)"] + us["OSQP solve (ADMM + polish)"] \
+        <= us["avoidance + robust certificate"]
+    assert "world step" in bench.format_report({"machine": bench.machine_info(), "quick": True,
+                                                "benchmarks": {"tick_breakdown": result}})

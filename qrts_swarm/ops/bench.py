@@ -229,6 +229,67 @@ def bench_train(quick: bool) -> dict:
             "cases": cases}
 
 
+# phase -> (module, class, method) timed around each call; inclusive times (step holds avoidance and observe)
+TICK_PHASES = {
+    "learner observe (state, reward, eq. 2)": ("qrts_swarm.core.learner", "Learners", "observe"),
+    "swarm table update (eq. 3)": ("qrts_swarm.engine.train", "SwarmTable", "update"),
+    "learner decide (epsilon-greedy on Q')": ("qrts_swarm.core.learner", "Learners", "decide"),
+    "world step": ("qrts_swarm.core.world", "World", "step"),
+    "  world observe (rays, inside, nearby)": ("qrts_swarm.core.world", "World", "observe"),
+    "  avoidance + robust certificate": ("qrts_swarm.core.avoidance", "CollisionAvoidance", "__call__"),
+    "    OSQP update (matrix refactorisation)": ("qrts_swarm.core.certificates", "_Solver", "update"),
+    "    OSQP solve (ADMM + polish)": ("qrts_swarm.core.certificates", "_Solver", "run"),
+}
+
+
+@benchmark("tick_breakdown")
+def bench_tick_breakdown(quick: bool) -> dict:
+    """Where one in-process 8-agent tick's time goes: the wall time of each phase, timed around every
+    call train() makes (perf_counter_ns, ~0.2 us per call, included); us per tick."""
+    import importlib
+
+    from qrts_swarm.engine.train import train
+
+    iterations, repeats = (500, 1) if quick else (3000, 3)
+    totals: dict[str, list[float]] = {phase: [] for phase in TICK_PHASES}
+    totals["  rest of the step (wheel clip, violation counts, Euler)"], totals["tick (train wall time)"] = [], []
+    originals = []
+    spent = dict.fromkeys(TICK_PHASES, 0)
+
+    def timed(phase, method):
+        def call(*args, **kwargs):
+            start = time.perf_counter_ns()
+            try:
+                return method(*args, **kwargs)
+            finally:
+                spent[phase] += time.perf_counter_ns() - start
+        return call
+
+    train(Config(agents=8, episodes=1, iterations=50))  # warm: compiled kernels loaded, solvers set up
+    try:
+        for phase, (module, cls, name) in TICK_PHASES.items():
+            owner = getattr(importlib.import_module(module), cls)
+            originals.append((owner, name, getattr(owner, name)))
+            setattr(owner, name, timed(phase, getattr(owner, name)))
+        for seed in range(repeats):
+            spent.update(dict.fromkeys(spent, 0))
+            result = train(Config(agents=8, episodes=1, iterations=iterations, seed=seed))
+            per_tick = {phase: ns / 1e3 / result.ticks for phase, ns in spent.items()}
+            for phase, us in per_tick.items():
+                totals[phase].append(us)
+            step = per_tick["world step"] - per_tick["  world observe (rays, inside, nearby)"] \
+                - per_tick["  avoidance + robust certificate"]
+            totals["  rest of the step (wheel clip, violation counts, Euler)"].append(step)
+            totals["tick (train wall time)"].append(result.wall_s * 1e6 / result.ticks)
+    finally:
+        for owner, name, method in originals:
+            setattr(owner, name, method)
+    return {"description": "train(Config(agents=8, episodes=1, iterations=I, seed=s)), each phase's wall time "
+                           "per tick (us); indented phases are inside the one above (world observe: both "
+                           "the call inside step and the episode's first)",
+            "cases": [{"phase": phase, "us_per_tick": summary(samples)} for phase, samples in totals.items()]}
+
+
 BUS_AGENTS = (1, 4, 8)
 BUS_AGGREGATIONS = ("coordinator", "p2p")
 MEMORY_POLL_S = 0.2
@@ -419,6 +480,9 @@ def format_report(report: dict) -> str:
                 w, c, a = case["world"], case["coordinator"], case["agent"]
                 lines.append(f"  agents={case['agents']}  world {w['median']:.1f} [{w['min']:.1f}-{w['max']:.1f}]  "
                              f"coordinator {c['median']:.1f}  agent {a['median']:.1f} [{a['min']:.1f}-{a['max']:.1f}] MiB")
+            elif "phase" in case:
+                t = case["us_per_tick"]
+                lines.append(f"  {case['phase']:<58} {t['median']:7.1f} us [{t['min']:.1f}-{t['max']:.1f}]")
             else:
                 s = case["ticks_per_s"]
                 lines.append(f"  agents={case['agents']}  {s['median']:8.0f} ticks/s [{s['min']:.0f}-{s['max']:.0f}]  "
