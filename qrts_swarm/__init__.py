@@ -10,4 +10,4 @@ Layers (each depends only on those above it):
   cli     the `qrts-swarm` command
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
