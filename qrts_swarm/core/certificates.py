@@ -18,9 +18,9 @@ Every certificate is the quadratic program (DESIGN.md §2)
 
 How it is solved (and why it is fast):
 - every row, its bound, the check of u_hat against all of them and the QP's linear term are built by
-  one compiled loop over robots and pairs (`_assemble_rows`, numba), in rps's row order: a 20-robot
-  tick's ~300 rows cost microseconds, where assembling them from numpy arrays cost ~100 us of
-  Python calls;
+  one compiled loop over robots and pairs (`_assemble_rows`, numba), in rps's row order: the 76
+  rows of an 8-robot tick take ~2 us, where assembling them from numpy arrays took ~80 us of
+  Python calls (the tick's OSQP update and solve take ~55 us);
 - the sparsity pattern is fixed per robot count (every pair always present), so one OSQP solver
   per robot count is set up once and afterwards only updated (Ax, q, l, u) and warm-started;
 - if u_hat already satisfies every row it IS the optimum (the objective is zero there), so it is
