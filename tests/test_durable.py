@@ -93,3 +93,55 @@ def test_both_checkpoints_damaged_is_one_error_naming_both(tmp_path):
     message = str(info.value)
     assert "\n" not in message and str(path) in message and str(rundir.previous_path(path)) in message
 
+
+
+def _world_state(n_robots: int = 3):
+    from qrts_swarm.core.config import Config
+    from qrts_swarm.core.streams import world_rng
+    from qrts_swarm.core.world import World
+    from qrts_swarm.nodes.world import _Record
+    world = World(Config(agents=n_robots), n_robots, world_rng(4))
+    world.reset()
+    world.step(np.array([0, 1, 2][:n_robots]))
+    record = _Record(100)
+    for i in range(n_robots):
+        record.join(f"a{i}", i, 0)
+    record.late_ticks, record.late_acts, record.deadline_misses = 2, 3, 1
+    return world, record
+
+
+def test_world_snapshot_round_trips_exactly_as_json(tmp_path):
+    from qrts_swarm.nodes import world as world_node
+    world, record = _world_state()
+    join_rng = np.random.default_rng([0, 7])
+    join_rng.random(5)
+    robots = {"a0": 0, "a1": 1, "a2": 2}
+    world_node._save_snapshot(tmp_path, "run1", record, 0, 40, 0, 40, world, join_rng, robots, ["a0", "a1", "a2"],
+                              np.array([2, 0, 1]))
+    assert not list(tmp_path.rglob("*.pkl"))
+    fresh = world_node._Record(100)
+    state = world_node._load_snapshot(tmp_path, "run1", fresh)
+    assert np.array_equal(state["poses"], world.poses) and state["poses"].dtype == np.float64
+    assert state["rng"] == world.rng.bit_generator.state and state["join_rng"] == join_rng.bit_generator.state
+    assert state["violations"] == world.violations and np.array_equal(state["avoiding_ticks"], world.avoiding_ticks)
+    assert state["last_actions"].tolist() == [2, 0, 1] and state["robots"] == robots and state["tick"] == 40
+    assert fresh.members == record.members and fresh.robot_ids == record.robot_ids
+    assert (fresh.late_ticks, fresh.late_acts, fresh.deadline_misses) == (2, 3, 1)
+    assert world_node._load_snapshot(tmp_path, "another-run", world_node._Record(100)) is None
+
+
+@pytest.mark.parametrize("content", [b"\x80\x04pickled", b"{}", b'{"schema": "qrts-swarm/world-snapshot/2"',
+                                     b"[1, 2]"])
+def test_a_corrupt_world_snapshot_is_one_warning_and_a_fresh_start(tmp_path, caplog, content):
+    from qrts_swarm.nodes import world as world_node
+    world, record = _world_state()
+    world_node._save_snapshot(tmp_path, "run1", record, 0, 40, 0, 40, world, np.random.default_rng(1),
+                              {"a0": 0, "a1": 1, "a2": 2}, ["a0", "a1", "a2"], np.array([2, 0, 1]))
+    snapshot = world_node.snapshot_dir(tmp_path) / world_node.SNAPSHOT_FILE
+    good = snapshot.read_bytes()
+    damaged = good.replace(b'"poses": [[', b'"poses": [["x", ') if content == b"{}" else content
+    snapshot.write_bytes(damaged)
+    with caplog.at_level(logging.WARNING):
+        assert world_node._load_snapshot(tmp_path, "run1", world_node._Record(100)) is None
+    if content != b"[1, 2]":  # a JSON list is not a snapshot of this run: ignored like another run's
+        assert len(caplog.records) == 1 and "cannot resume from" in caplog.text and str(snapshot) in caplog.text

@@ -19,7 +19,6 @@ from __future__ import annotations
 import io
 import json
 import logging
-import pickle
 import threading
 import time
 from pathlib import Path
@@ -28,6 +27,7 @@ import numpy as np
 
 from qrts_swarm.bus import Bus, Inbox, Membership, SessionOptions, keys
 from qrts_swarm.core.config import Config
+from qrts_swarm.core.dynamics import Violations
 from qrts_swarm.core.state import STRAIGHT
 from qrts_swarm.core.streams import world_rng
 from qrts_swarm.core.world import World
@@ -41,7 +41,8 @@ REALTIME_HZ = 30.0
 SETTLE_S = 0.3  # declarations travel in ms; this margin makes "token seen" imply "subscribers known"
 START_TIMEOUT_S = 60.0
 SNAPSHOT_EVERY = 500
-SNAPSHOT_SCHEMA = "qrts-swarm/world-snapshot/1"
+SNAPSHOT_SCHEMA = "qrts-swarm/world-snapshot/2"
+SNAPSHOT_FILE = "snapshot.json"
 
 
 def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
@@ -152,36 +153,48 @@ def _save_snapshot(out, run_id, record, since, tick, episode, iteration, world, 
              avoiding=record.avoiding[since:tick], present=record.present[since:tick])
     rundir.atomic_write_bytes(folder / f"record-{since}.npz", buf.getvalue())
     state = {"schema": SNAPSHOT_SCHEMA, "run_id": run_id, "tick": tick, "episode": episode, "iteration": iteration,
-             "poses": world.poses.copy(), "rng": world.rng.bit_generator.state,
-             "join_rng": join_rng.bit_generator.state, "violations": world.violations,
-             "avoiding_ticks": world.avoiding_ticks.copy(), "robots": dict(robots), "lockstep": list(lockstep),
-             "last_actions": last_actions.copy(), "members": [dict(m) for m in record.members],
-             "robot_ids": dict(record.robot_ids), "late": (record.late_ticks, record.late_acts, record.deadline_misses)}
-    rundir.atomic_write_bytes(folder / "snapshot.pkl", pickle.dumps(state))
+             "poses": world.poses.tolist(), "rng": world.rng.bit_generator.state,
+             "join_rng": join_rng.bit_generator.state, "violations": world.violations.to_dict(),
+             "avoiding_ticks": world.avoiding_ticks.tolist(), "robots": dict(robots), "lockstep": list(lockstep),
+             "last_actions": last_actions.tolist(), "members": [dict(m) for m in record.members],
+             "robot_ids": sorted(record.robot_ids.items()), "late": [record.late_ticks, record.late_acts,
+                                                                     record.deadline_misses]}
+    # JSON, not pickle: loading a run directory must never run code from it (floats round-trip exactly)
+    rundir.atomic_write_bytes(folder / SNAPSHOT_FILE, json.dumps(state).encode())
 
 
 def _load_snapshot(out: Path, run_id: str, record: "_Record") -> dict | None:
-    """This run's snapshot (and its record rows put back into `record`), or None."""
+    """This run's snapshot (and its record rows put back into `record`), or None (logged if unreadable)."""
+    path = snapshot_dir(out) / SNAPSHOT_FILE
     try:
-        state = pickle.loads((snapshot_dir(out) / "snapshot.pkl").read_bytes())  # our own file, written atomically
-        if state.get("schema") != SNAPSHOT_SCHEMA or state.get("run_id") != run_id:
+        state = json.loads(path.read_bytes())
+        if not isinstance(state, dict) or state.get("schema") != SNAPSHOT_SCHEMA or state.get("run_id") != run_id:
             return None
+        n_robots = len(state["robots"])
+        state["poses"] = np.array(state["poses"], dtype=float).reshape(3, n_robots)
+        state["avoiding_ticks"] = np.array(state["avoiding_ticks"], dtype=np.int64).reshape(n_robots)
+        state["last_actions"] = np.array(state["last_actions"], dtype=np.int64).reshape(n_robots)
+        state["violations"] = Violations(**state["violations"])
+        for name in ("rng", "join_rng"):  # a malformed state fails here, not mid-resume
+            world_rng(0).bit_generator.state = state[name]
         for chunk in sorted(snapshot_dir(out).glob("record-*.npz"), key=lambda p: int(p.stem.split("-")[1])):
             since = int(chunk.stem.split("-")[1])
             if since >= state["tick"]:
                 continue
-            with np.load(chunk) as data:
+            with np.load(chunk, allow_pickle=False) as data:
                 width = data["rewards"].shape[1]
                 record._fit(width - 1)
                 rows = slice(since, since + data["rewards"].shape[0])
                 for name in ("rewards", "inside", "avoiding", "present"):
                     getattr(record, name)[rows, :width] = data[name]
-    except (OSError, ValueError, KeyError, EOFError, pickle.UnpicklingError) as exc:
+        members, robot_ids = list(state["members"]), {int(robot): str(agent) for robot, agent in state["robot_ids"]}
+        late_ticks, late_acts, deadline_misses = (int(v) for v in state["late"])
+    except (OSError, ValueError, KeyError, TypeError, EOFError) as exc:
         if not isinstance(exc, FileNotFoundError):
-            log.warning("world: cannot resume from %s: %s", snapshot_dir(out) / "snapshot.pkl", exc)
+            log.warning("world: cannot resume from %s (%s); starting the run from tick 0", path, exc)
         return None
-    record.members, record.robot_ids = state["members"], state["robot_ids"]
-    record.late_ticks, record.late_acts, record.deadline_misses = state["late"]
+    record.members, record.robot_ids = members, robot_ids
+    record.late_ticks, record.late_acts, record.deadline_misses = late_ticks, late_acts, deadline_misses
     return state
 
 
