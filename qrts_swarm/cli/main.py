@@ -29,16 +29,23 @@ def fail(message: str) -> None:
     sys.exit(2)
 
 
+def read_json(path: str, flag: str, hint: str = "") -> Any:
+    """The JSON file given to `flag`, or one line naming what is wrong with it."""
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        fail(f"{flag} {path}: no such file")
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        fail(f"{flag} {path}: not valid JSON ({exc}){hint}")
+    except OSError as exc:  # a directory, no permission, ...
+        fail(f"{flag} {path}: cannot be read ({exc.strerror or exc})")
+
+
 def load_config(config_file: str | None, overrides: dict[str, Any]) -> Config:
     """Config from an optional JSON file, then the command-line flags that were given."""
     data: dict[str, Any] = {}
     if config_file:
-        try:
-            data = json.loads(Path(config_file).read_text())
-        except FileNotFoundError:
-            fail(f"--config {config_file}: no such file")
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            fail(f"--config {config_file}: not valid JSON ({exc}); see docs for the format")
+        data = read_json(config_file, "--config", "; see docs for the format")
         if isinstance(data, dict) and "config" in data and "schema" in data:
             data = data["config"]  # a run.json is a valid config file too
     try:
@@ -526,12 +533,7 @@ def _load_results(results_file: str) -> dict[str, Any]:
     """A results.json of `qrts-swarm experiment`, or one line naming what is wrong with the file."""
     from qrts_swarm.ops.experiments import RESULTS_SCHEMA
 
-    try:
-        results = json.loads(Path(results_file).read_text())
-    except FileNotFoundError:
-        fail(f"--results {results_file}: no such file")
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        fail(f"--results {results_file}: not valid JSON ({exc})")
+    results = read_json(results_file, "--results")
     if not isinstance(results, dict) or results.get("schema") != RESULTS_SCHEMA:
         fail(f"--results {results_file}: not a results.json of `qrts-swarm experiment` (schema {RESULTS_SCHEMA})")
     return results
