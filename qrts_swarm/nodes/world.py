@@ -89,6 +89,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
         seen_at: dict[str, float] = {}
         period = 1.0 / REALTIME_HZ
         clock_start = time.monotonic() - tick * period
+        world.observe()  # loads the compiled sensor kernels (~0.3 s of CPU once) before the loop's CPU count starts
         node.loop_started()
         for episode in range(first_episode, cfg.episodes):
             if snapshot is not None and episode == first_episode:
