@@ -50,9 +50,9 @@ EVALUATION_SEED_OFFSET = 1  # evaluation episodes start from poses the training 
 CURVE_POINTS = 500  # points kept of each smoothed MCR curve: a 1M curve at k >= 15,000 loses nothing
 TRAJECTORY_POINTS = 400  # poses kept of each robot's Fig. 10 trajectory
 # Cost model for ordering runs and estimating wall time: seconds per tick = base + per agent.
-# Fitted to the full paper run on this 2-core machine (two workers, docs/results.json): median
-# 5370 ticks/s (1 agent), 3340 (4), 2160 (8).
-SECONDS_PER_TICK = (1.6e-4, 3.7e-5)
+# Least squares over the runs of the full paper run on this 2-core machine (two workers,
+# docs/results.json, 0.2.0): median 10,730 ticks/s (1 agent), 7,300 (4), 4,140 (8); predicts 17.2 of 17.6 min.
+SECONDS_PER_TICK = (8.1e-5, 1.6e-5)
 
 # The paper's figures, to print beside ours (Table 2; §3.3; §3.4).
 PAPER = {
