@@ -351,3 +351,13 @@ def test_unpolished_answers_are_finished_to_the_tight_tolerance(monkeypatch):
         A, b = robust_rows(poses, boundary=ARENA)
         assert active_rows(A, b, wheels(dxu_hat)) > 0
         assert worst_violation(A, b, wheels(dxu)) <= TOL
+
+
+def test_osqp_prints_nothing_when_polishing_finds_no_active_row(capsys):
+    import scipy.sparse as sp
+    # the optimum (1, 1) lies 1e-12 inside the row's bound: OSQP's polish finds no active row and says so
+    solver = ours._Solver(sp.csc_matrix(np.eye(2)), np.array([-1.0, -1.0]), sp.csc_matrix(np.array([[1.0, 0.0]])),
+                          np.array([-np.inf]), np.array([1.0 - 1e-12]))
+    solution = solver.run()
+    assert np.allclose(solution, [1.0, 1.0], atol=1e-6)
+    assert capsys.readouterr().out == ""

@@ -44,7 +44,9 @@ distance (rps reuses a stale variable there).
 from __future__ import annotations
 
 import functools
+import io
 import math
+import sys
 from dataclasses import asdict, dataclass
 
 import numba
@@ -67,6 +69,14 @@ _POLISH_SUCCEEDED = 1
 SLACK_WEIGHT = 1e4
 
 _SOLVED = osqp.SolverStatus.OSQP_SOLVED
+
+
+class _Discard(io.TextIOBase):
+    def write(self, text: str) -> int:
+        return len(text)
+
+
+_DISCARD = _Discard()
 
 
 @dataclass
@@ -210,13 +220,21 @@ class _Solver:
     def run(self) -> np.ndarray | None:
         """Solve; if polishing did not succeed, the ADMM answer is only 1e-5 accurate: continue it to 1e-8.
         Returns the primal solution, or None unless solved."""
-        self._solver.solve()
+        self._quiet_solve()
         info = self._solver.info
         if info.status_val == _SOLVED and info.status_polish != _POLISH_SUCCEEDED:
             self.osqp.update_settings(**TIGHT_TOLERANCE)
-            self._solver.solve()
+            self._quiet_solve()
             self.osqp.update_settings(eps_abs=OSQP_SETTINGS["eps_abs"], eps_rel=OSQP_SETTINGS["eps_rel"])
         return np.array(self._solver.solution.x) if self._solver.info.status_val == _SOLVED else None
+
+    def _quiet_solve(self) -> None:
+        # OSQP prints "Polishing not needed - ..." through Python's sys.stdout even with verbose=False
+        stdout, sys.stdout = sys.stdout, _DISCARD
+        try:
+            self._solver.solve()
+        finally:
+            sys.stdout = stdout
 
     def restart(self, n_vars: int, n_rows: int) -> None:
         """An infeasible run leaves diverging iterates: do not warm-start the next call from them."""
