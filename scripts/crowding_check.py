@@ -28,7 +28,7 @@ def main() -> None:
         parser.error("--agents must be >= 1 and --episodes >= 2")
 
     cfg = training_run(args.agents, 1, FULL, args.seed).config()
-    trained = train(cfg)  # 200 x 5000 iterations: ~7 min for 8 agents on one core
+    trained = train(cfg)  # 200 x 5000 iterations: ~4 min for 8 agents on one core
     results = {}
     for robots in sorted({args.agents, max(1, args.agents // 2), 1}, reverse=True):
         eval_cfg = cfg.replace(agents=robots, episodes=args.episodes, seed=cfg.seed + EVALUATION_SEED_OFFSET)
