@@ -66,7 +66,9 @@ def render(results: dict[str, Any], figures: str) -> str:
             lines.append(f"| {n} | {ours['mean']:.2f} ± {ours['std']:.2f} % ({ours['episodes']} episodes) "
                          f"| {ref['mean']:.2f} ± {ref['std']:.2f} % |")
         lines += ["", "Protocol: each agent's trained table warm-starts greedy episodes (epsilon 0) from new "
-                  "random poses; SRP (eq. 5) per episode, mean ± sample std.", ""]
+                  "random poses; SRP (eq. 5) per episode, mean ± sample std. The ± is over the episodes of "
+                  "one training run: runs with other seeds can differ by far more (docs/learning.md "
+                  "compares three seeds).", ""]
     if "convergence_iteration" in results:
         lines += ["## Convergence iteration (Fig. 8, D = 1)", "",
                   "`metrics.convergence_iteration` on the movmean-smoothed MCR (the same rule for every "
