@@ -110,6 +110,13 @@ NO_OBSTACLES = np.empty((2, 0))
 FEASIBLE, NEEDS_SOLVE, NOT_FINITE = 0, 1, 2
 
 
+@numba.njit(cache=True, nogil=True)
+def _distance_gradient(ex, ey, input_maps, k):
+    """2 e^T G_k: how |e|^2 changes with robot k's decision variables, e its point's offset."""
+    return (2.0 * (ex * input_maps[k, 0, 0] + ey * input_maps[k, 1, 0]),
+            2.0 * (ex * input_maps[k, 0, 1] + ey * input_maps[k, 1, 1]))
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _assemble_rows(points, input_maps, u, obstacles, sides, disturbance, barrier_gain, safety_radius, box_limit,
                    hessian_block, data, upper, q):
@@ -134,10 +141,9 @@ def _assemble_rows(points, input_maps, u, obstacles, sides, disturbance, barrier
         for j in range(i + 1, n):
             ex, ey = points[0, i] - points[0, j], points[1, i] - points[1, j]
             h = ex * ex + ey * ey - radius2
-            a0 = -2.0 * (ex * input_maps[i, 0, 0] + ey * input_maps[i, 1, 0])
-            a1 = -2.0 * (ex * input_maps[i, 0, 1] + ey * input_maps[i, 1, 1])
-            a2 = 2.0 * (ex * input_maps[j, 0, 0] + ey * input_maps[j, 1, 0])
-            a3 = 2.0 * (ex * input_maps[j, 0, 1] + ey * input_maps[j, 1, 1])
+            g0, g1 = _distance_gradient(ex, ey, input_maps, i)
+            a0, a1 = -g0, -g1
+            a2, a3 = _distance_gradient(ex, ey, input_maps, j)
             bound = barrier_gain * h * h * h - disturbance * (abs(a0) + abs(a1) + abs(a2) + abs(a3))
             norm = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3)
             scale = 1.0 / norm if norm > 1e-12 else 1.0
@@ -154,8 +160,8 @@ def _assemble_rows(points, input_maps, u, obstacles, sides, disturbance, barrier
         for m in range(obstacles.shape[1]):
             ex, ey = points[0, k] - obstacles[0, m], points[1, k] - obstacles[1, m]
             h = ex * ex + ey * ey - radius2
-            a0 = -2.0 * (ex * input_maps[k, 0, 0] + ey * input_maps[k, 1, 0])
-            a1 = -2.0 * (ex * input_maps[k, 0, 1] + ey * input_maps[k, 1, 1])
+            g0, g1 = _distance_gradient(ex, ey, input_maps, k)
+            a0, a1 = -g0, -g1
             bound = barrier_gain * h * h * h - disturbance * (abs(a0) + abs(a1))
             norm = math.sqrt(a0 * a0 + a1 * a1)
             scale = 1.0 / norm if norm > 1e-12 else 1.0

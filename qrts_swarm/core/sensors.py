@@ -5,7 +5,7 @@ Each robot casts `len(angles_deg)` rays from its centre, at the given angles to 
 the track. A reading is the distance to the nearest border crossing along the ray, whether the
 robot is inside the track or not; no crossing within max_range reads inf.
 
-The cast is a compiled loop (numba): for 8 robots it visits 4 x 256 ray-segment pairs per robot in
+The cast is a compiled loop (numba): for 8 robots it visits 4 rays x 128 segments (the ellipse) per robot in
 ~7 us, where the same arithmetic as (N, 4, S) numpy arrays took ~40 us of a ~400 us training tick.
 Only the world imports this module (agents read their Table 1 states from core.state).
 """
