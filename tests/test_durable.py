@@ -130,8 +130,8 @@ def test_world_snapshot_round_trips_exactly_as_json(tmp_path):
     assert world_node._load_snapshot(tmp_path, "another-run", world_node._Record(100)) is None
 
 
-@pytest.mark.parametrize("content", [b"\x80\x04pickled", b"{}", b'{"schema": "qrts-swarm/world-snapshot/2"',
-                                     b"[1, 2]"])
+@pytest.mark.parametrize("content", [b"\x80\x04pickled", "wrong-typed poses", b'{"schema": "qrts-swarm/world-snapshot/2"',
+                                     b"[1, 2]"], ids=["pickle", "wrong-typed", "truncated", "not-a-map"])
 def test_a_corrupt_world_snapshot_is_one_warning_and_a_fresh_start(tmp_path, caplog, content):
     from qrts_swarm.nodes import world as world_node
     world, record = _world_state()
@@ -139,7 +139,7 @@ def test_a_corrupt_world_snapshot_is_one_warning_and_a_fresh_start(tmp_path, cap
                               {"a0": 0, "a1": 1, "a2": 2}, ["a0", "a1", "a2"], np.array([2, 0, 1]))
     snapshot = world_node.snapshot_dir(tmp_path) / world_node.SNAPSHOT_FILE
     good = snapshot.read_bytes()
-    damaged = good.replace(b'"poses": [[', b'"poses": [["x", ') if content == b"{}" else content
+    damaged = good.replace(b'"poses": [[', b'"poses": [["x", ') if content == "wrong-typed poses" else content
     snapshot.write_bytes(damaged)
     with caplog.at_level(logging.WARNING):
         assert world_node._load_snapshot(tmp_path, "run1", world_node._Record(100)) is None
