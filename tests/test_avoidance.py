@@ -76,3 +76,24 @@ def test_without_certificate_nearby_robots_head_for_the_goal_ahead(goal_distance
     np.testing.assert_allclose(velocities[:, :2], [[expected_speed] * 2, [0.0, 0.0]], atol=1e-12)
     assert np.array_equal(velocities[:, 2], nominal[:, 2])
     assert avoidance.stats.calls == 0
+
+
+def test_scope_avoiding_leaves_every_other_robot_exactly_nominal_even_at_the_arena_edge():
+    # robot 2 drives at the wall 0.1 m away: the certificate on all robots would slow it down
+    poses = np.array([[-0.12, 0.12, 1.5], [0.0, 0.0, 0.0], [0.0, np.pi, 0.0]])
+    nominal = np.array([[0.12, 0.12, 0.12], [0.0, 0.0, 0.0]])
+    nearby = nearby_robots(poses)
+    everywhere = CollisionAvoidance(AvoidanceConfig(), ROBOT)(poses, nominal, nearby)
+    local = CollisionAvoidance(AvoidanceConfig(certificate_scope="avoiding"), ROBOT)(poses, nominal, nearby)
+    assert everywhere[0, 2] < 0.12  # the boundary row binds
+    assert np.array_equal(local[:, 2], nominal[:, 2])
+    assert local[0, 0] < 0.12 and local[0, 1] < 0.12  # the pair still avoids each other
+
+
+def test_without_the_arena_boundary_a_robot_may_drive_at_the_wall():
+    poses = np.array([[1.5], [0.0], [0.0]])
+    nominal = np.array([[0.12], [0.0]])
+    with_boundary = CollisionAvoidance(AvoidanceConfig(), ROBOT)(poses, nominal, np.array([False]))
+    without = CollisionAvoidance(AvoidanceConfig(arena_boundary=False), ROBOT)(poses, nominal, np.array([False]))
+    assert with_boundary[0, 0] < 0.12
+    assert np.array_equal(without, nominal)

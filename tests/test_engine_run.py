@@ -76,6 +76,12 @@ def test_run_directory_has_the_contract_fields(tmp_path):
                 "ticks_per_s", "mcr_final", "success_rate", "q_swarm_sha256", "members", "faults", "bus"):
         assert key in on_disk, key
     assert on_disk["iterations"] == 200 and len(on_disk["members"]) == 2
+    from qrts_swarm.core.metrics import convergence_iteration, final_mcr, mcr, movmean, settled_iteration
+    rewards = np.load(tmp_path / "rewards.npz")["rewards"]
+    smoothed = movmean(mcr(rewards), on_disk["mcr_window"])
+    assert on_disk["convergence_iteration"] == convergence_iteration(smoothed, on_disk["mcr_window"])
+    assert on_disk["convergence_iteration_settled"] == settled_iteration(smoothed)
+    assert on_disk["mcr_final"] == pytest.approx(final_mcr(mcr(rewards), on_disk["mcr_window"]))
     q, meta, q_local = rundir.load_tables(tmp_path / "tables.npz")
     assert rundir.q_swarm_sha256(q) == on_disk["q_swarm_sha256"]
     assert q_local.shape == (2, 162, 3) and meta["run_id"] == run["run_id"]

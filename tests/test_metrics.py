@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from qrts_swarm.core.metrics import (CONVERGENCE_BAND, convergence_iteration, mcr, movmean, srp,
+from qrts_swarm.core.metrics import (CONVERGENCE_BAND, CONVERGENCE_RISE, convergence_iteration, final_mcr, settled_iteration, mcr, movmean, srp,
                                      srp_per_episode)
 
 X = [4, 8, 6, -1, -2, -3, -1, 3, 4, 5]
@@ -62,42 +62,73 @@ def _approach(n=10_000, tau=1000.0, start=-3.0, plateau=1.5):
     return plateau - (plateau - start) * np.exp(-t / tau)
 
 
-def test_convergence_of_an_exponential_approach():
+def test_settling_of_an_exponential_approach():
     tau = 1000.0
-    got = convergence_iteration(_approach(tau=tau))
+    got = settled_iteration(_approach(tau=tau))
     # |c - plateau| = D exp(-t/tau) <= band * D  <=>  t >= tau ln(1/band), up to the 1e-4 D by which
     # the tail mean sits below the asymptote (a shift of ~tau * 1e-4 / band = 2 iterations)
     assert abs(got - tau * np.log(1 / CONVERGENCE_BAND)) <= 5
 
 
-def test_convergence_is_invariant_to_offset_and_scale():
+def test_settling_is_invariant_to_offset_and_scale():
     curve = _approach()
-    assert convergence_iteration(3.0 * curve - 7.0) == convergence_iteration(curve)
-    assert convergence_iteration(-curve) == convergence_iteration(curve)  # a falling curve too
+    assert settled_iteration(3.0 * curve - 7.0) == settled_iteration(curve)
+    assert settled_iteration(-curve) == settled_iteration(curve)  # a falling curve too
 
 
-def test_convergence_of_a_noisy_smoothed_curve_lands_near_the_noiseless_one():
+def test_settling_of_a_noisy_smoothed_curve_lands_near_the_noiseless_one():
     rng = np.random.default_rng(0)
     n, tau = 200_000, 20_000.0
     noiseless = _approach(n=n, tau=tau)
-    got = convergence_iteration(movmean(noiseless + rng.normal(0, 1.0, n), 15_000))
+    got = settled_iteration(movmean(noiseless + rng.normal(0, 1.0, n), 15_000))
     # smoothing shifts the answer (the shrunk first windows lower the departure); the noise left
     # after smoothing (sigma / sqrt(k) = 0.008, peaks ~0.02) moves it by at most ~0.02 over the
     # slope at the crossing (band * departure / tau = 0.19 / tau per iteration): ~0.1 tau
-    assert abs(got - convergence_iteration(movmean(noiseless, 15_000))) < 0.1 * tau
+    assert abs(got - settled_iteration(movmean(noiseless, 15_000))) < 0.1 * tau
 
 
 def test_curves_that_never_settle_are_not_converged():
-    assert convergence_iteration(np.linspace(0, 1, 1000)) is None  # still rising at the end
+    assert settled_iteration(np.linspace(0, 1, 1000)) is None  # still rising at the end
     late_drop = _approach()
     late_drop[9500:] -= 2.0  # the plateau is lost in the last 5 %
-    assert convergence_iteration(late_drop) is None
+    assert settled_iteration(late_drop) is None
 
 
-def test_a_flat_curve_converges_at_once_and_a_late_dip_delays_convergence():
-    assert convergence_iteration(np.full(500, 2.0)) == 0
+def test_a_flat_curve_settles_at_once_and_a_late_dip_delays_settling():
+    assert settled_iteration(np.full(500, 2.0)) == 0
     curve = _approach()
     dipped = curve.copy()
     dipped[6000:6100] -= 4.0  # a transient (e.g. the track moved) after the first convergence
-    assert convergence_iteration(curve) < 6000
-    assert convergence_iteration(dipped) == 6100
+    assert settled_iteration(curve) < 6000
+    assert settled_iteration(dipped) == 6100
+
+
+def test_rise_rule_of_an_exponential_approach():
+    # MCR_0 = c(k/2); the 90 % level is reached where exp(-t/tau) = 0.1 exp(-(k/2)/tau), i.e. at
+    # t = k/2 + tau ln 10 (up to the tail mean sitting 1e-4 below the asymptote)
+    tau, window = 1000.0, 200
+    got = convergence_iteration(_approach(tau=tau), window)
+    assert abs(got - (window // 2 + tau * np.log(1 / (1 - CONVERGENCE_RISE)))) <= 3
+
+
+def test_rise_rule_ignores_noise_on_the_plateau_where_settling_does_not():
+    rng = np.random.default_rng(1)
+    n, tau, window = 200_000, 10_000.0, 15_000
+    curve = movmean(_approach(n=n, tau=tau) + rng.normal(0, 1.0, n), window)
+    curve[150_000:] += 0.3 * np.sin(np.arange(n - 150_000) / 3000.0)  # a late swing on the plateau
+    got = convergence_iteration(curve, window)
+    assert window // 2 < got < window // 2 + 4 * tau
+    assert settled_iteration(curve) is None or settled_iteration(curve) > 150_000
+
+
+def test_rise_rule_has_no_answer_without_a_rise():
+    assert convergence_iteration(np.linspace(1, 0, 1000), 10) is None  # falling
+    assert convergence_iteration(np.full(1000, 2.0), 10) is None  # flat
+    assert convergence_iteration(_approach(n=100), 400) is None  # shorter than one window
+
+
+def test_final_mcr_is_the_mean_of_the_last_window():
+    curve = np.arange(10.0)
+    assert final_mcr(curve, 4) == pytest.approx(7.5)
+    assert final_mcr(curve, 50) == pytest.approx(4.5)
+    assert final_mcr(np.zeros(0), 4) is None

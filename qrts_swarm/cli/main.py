@@ -517,6 +517,40 @@ def _register_experiments() -> None:
 _register_experiments()
 
 
+@experiment.command("study", short_help="The reproduction study: both readings, sharing, certificates, over seeds")
+@click.option("--quick", is_flag=True, help="CI sizes (under 3 minutes on 2 cores), same pipeline.")
+@click.option("--out", type=click.Path(file_okay=False), default="runs/study", show_default=True,
+              help="Output folder: results.json, the PNGs and runs/ (the same command again resumes).")
+@click.option("--jobs", type=int, default=2, show_default=True, help="Worker processes (one core each).")
+@click.option("--dry-run", is_flag=True, help="Print the grid and the estimated wall time; run nothing.")
+@click.option("--quiet", is_flag=True, help="No progress bars: one line per finished run.")
+def experiment_study(quick, out, jobs, dry_run, quiet) -> None:
+    """The reproduction study (docs/results.md): the arms of ops/study.py at 1, 4 and 8 agents over seeds."""
+    from qrts_swarm.ops import study
+
+    if jobs < 1:
+        fail(f"--jobs {jobs}: use at least 1 worker")
+    out_dir = Path(out)
+    if out_dir.exists() and not out_dir.is_dir():
+        fail(f"--out {out_dir}: is a file; pass a folder")
+    protocol = study.QUICK if quick else study.FULL
+    if dry_run:
+        runs = study.plan(protocol)
+        for name, arm in study.ARMS.items():
+            click.echo(f"{name:>20}: agents {', '.join(map(str, arm.agents))}; {arm.summary}")
+        click.echo(f"{'grid':>20}: {len(runs)} runs ({len(protocol.seeds)} seeds), "
+                   f"{sum(s.ticks() for s in runs):,} ticks, ~{study.estimate_study_wall_s(protocol, jobs) / 60:,.1f} "
+                   f"min with {jobs} worker(s)")
+        return
+    command = " ".join(["qrts-swarm experiment study", *(["--quick"] if quick else []), "--out",
+                        shlex.quote(str(out_dir)), "--jobs", str(jobs)])
+    results = study.run_study(out_dir, quick=quick, jobs=jobs, progress=not quiet, command=command)
+    for key in ("reproduction_arm", "srp_final", "convergence_iteration", "sharing_speedup"):
+        click.echo(f"{key:>22}: {json.dumps(results[key])}")
+    click.echo(f"{'wall_s':>22}: {results['wall_s']}")
+    click.echo(f"{'results':>22}: {out_dir / 'results.json'}")
+
+
 @experiment.command("report")
 @click.option("--results", "results_file", type=click.Path(dir_okay=False), required=True,
               help="results.json of an `experiment` run.")

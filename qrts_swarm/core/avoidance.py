@@ -43,7 +43,7 @@ def _nearby_robots(xy, distance):
 
 
 class CollisionAvoidance:
-    """Algorithm 1 for robots flagged nearby, then the robust certificate on all robots."""
+    """Algorithm 1 for robots flagged nearby, then the robust certificate on all robots (or on those only)."""
 
     def __init__(self, avoidance: AvoidanceConfig, robot: RobotConfig):
         self.config = avoidance
@@ -54,7 +54,8 @@ class CollisionAvoidance:
             disturbance=avoidance.disturbance, wheel_vel_limit=robot.max_wheel_speed,
             base_length=robot.base_length, wheel_radius=robot.wheel_radius,
             projection_distance=avoidance.projection_distance, barrier_gain=avoidance.barrier_gain,
-            safety_radius=avoidance.safety_radius, boundary_points=np.array(robot.arena, dtype=float))
+            safety_radius=avoidance.safety_radius,
+            boundary_points=np.array(robot.arena, dtype=float) if avoidance.arena_boundary else None)
 
     @property
     def stats(self) -> CertificateStats:
@@ -73,6 +74,8 @@ class CollisionAvoidance:
             goals = pose[:2] + self.config.goal_distance * heading  # Algorithm 1: ahead along the heading
             dxi = self.position_controller(pose[:2], goals)
             velocities[:, nearby] = self.si_to_uni_dynamics(dxi, pose)
-        if self.config.certificate:
+        if self.config.certificate and self.config.certificate_scope == "all":
             velocities = self.certificate(velocities, poses)
+        elif self.config.certificate and nearby.any():  # scope "avoiding": only the robots Algorithm 1 took over
+            velocities[:, nearby] = self.certificate(velocities[:, nearby], poses[:, nearby])
         return velocities

@@ -103,7 +103,13 @@ class AvoidanceConfig:
     safety_radius: float = 0.17  # m
     projection_distance: float = 0.05  # m
     disturbance: float = 5.0  # rad/s, wheel-speed disturbance box
-    certificate: bool = True  # run the robust certificate on all robots every tick
+    certificate: bool = True  # run the robust certificate
+    # all: every robot every tick (rps's habit); avoiding: only the robots in Algorithm 1, the paper's
+    # "between two adjacent agents" (the nearby flag is symmetric, so their neighbours are included)
+    certificate_scope: str = "all"
+    arena_boundary: bool = True  # rps's _with_boundary rows; MATLAB's create_uni_barrier_certificate2 has none
+
+    CERTIFICATE_SCOPES = ("all", "avoiding")
 
 
 @dataclass(frozen=True)
@@ -150,6 +156,8 @@ class Config:
             (self.aggregation in self.AGGREGATIONS, "aggregation", " | ".join(self.AGGREGATIONS)),
             (self.clock in self.CLOCKS, "clock", " | ".join(self.CLOCKS)),
             (self.reset in self.RESETS, "reset", " | ".join(self.RESETS)),
+            (self.avoidance.certificate_scope in AvoidanceConfig.CERTIFICATE_SCOPES, "avoidance.certificate_scope",
+             " | ".join(AvoidanceConfig.CERTIFICATE_SCOPES)),
             (self.comm_range >= 0, "comm_range", "a distance in metres >= 0 (0 = unlimited)"),
             (0.0 <= lr.alpha <= 1.0, "learning.alpha", "a number in [0, 1]"),
             (0.0 <= lr.gamma < 1.0, "learning.gamma", "a number in [0, 1)"),

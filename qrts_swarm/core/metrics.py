@@ -1,7 +1,10 @@
-"""Metrics of a run: MCR (eq. 4), MATLAB's movmean (§2.6.2), SRP (eq. 5), convergence iteration.
+"""Metrics of a run: MCR (eq. 4), MATLAB's movmean (§2.6.2), SRP (eq. 5), two convergence rules.
 
-    smoothed = movmean(mcr(rewards), 15_000)     # rewards (T, A)
-    convergence_iteration(smoothed)              # int | None
+    curve = mcr(rewards)                         # rewards (T, A) -> (T,)
+    smoothed = movmean(curve, 15_000)
+    convergence_iteration(smoothed, 15_000)      # int | None: 90 % of the rise (the study's rule)
+    settled_iteration(smoothed)                  # int | None: stays on the final plateau (the older rule)
+    final_mcr(curve, 15_000)                     # mean MCR of the last window: `mcr_final` everywhere
     srp(inside), srp_per_episode(inside, cfg.iterations)
 """
 
@@ -10,7 +13,8 @@ from __future__ import annotations
 import numpy as np
 
 CONVERGENCE_TAIL = 0.10  # the plateau is the mean of the last 10 % of the smoothed curve
-CONVERGENCE_BAND = 0.05  # converged = within 5 % of the curve's largest departure from the plateau
+CONVERGENCE_BAND = 0.05  # settled = within 5 % of the curve's largest departure from the plateau
+CONVERGENCE_RISE = 0.90  # converged = the smoothed MCR has made 90 % of its rise
 
 
 def movmean(x: np.ndarray, k: int) -> np.ndarray:
@@ -52,8 +56,38 @@ def srp_per_episode(inside: np.ndarray, iterations: int) -> np.ndarray:
     return 100.0 * episodes.mean(axis=1)
 
 
-def convergence_iteration(smoothed_mcr: np.ndarray, tail: float = CONVERGENCE_TAIL,
-                          band: float = CONVERGENCE_BAND) -> int | None:
+def final_mcr(curve: np.ndarray, window: int) -> float | None:
+    """`mcr_final`: the mean of the raw MCR (eq. 4) over the last `window` iterations (None if empty)."""
+    tail = np.asarray(curve, dtype=np.float64)[-int(window):]
+    return float(tail.mean()) if tail.size else None
+
+
+def convergence_iteration(smoothed_mcr: np.ndarray, window: int, tail: float = CONVERGENCE_TAIL,
+                          rise: float = CONVERGENCE_RISE) -> int | None:
+    """The first iteration at which the smoothed MCR has made `rise` (90 %) of its rise, or None.
+
+    Declared before the study's data (issue 12): MCR_0 = the smoothed value at the first full
+    movmean window (index window // 2), MCR_end = the mean of the last `tail` (10 %) of the
+    smoothed curve; converged at the first t >= window // 2 with
+    MCR(t) >= MCR_0 + rise * (MCR_end - MCR_0). A curve that does not rise (MCR_end <= MCR_0), or
+    is shorter than one window, has no convergence iteration: None. Robust to noise on the
+    plateau, unlike settled_iteration, because it asks when the curve first gets there, not
+    whether it stays.
+    """
+    curve = np.asarray(smoothed_mcr, dtype=np.float64)
+    n, start = curve.size, int(window) // 2
+    if start >= n:
+        return None
+    start_value = curve[start]
+    end_value = curve[n - max(1, int(round(tail * n))):].mean()
+    if not end_value > start_value:
+        return None
+    reached = np.flatnonzero(curve[start:] >= start_value + rise * (end_value - start_value))
+    return start + int(reached[0]) if reached.size else None
+
+
+def settled_iteration(smoothed_mcr: np.ndarray, tail: float = CONVERGENCE_TAIL,
+                      band: float = CONVERGENCE_BAND) -> int | None:
     """The first iteration after which the smoothed MCR stays on its final plateau, or None.
 
     plateau = mean of the last `tail` (10 %) of the curve; departure = max |curve - plateau| over

@@ -41,7 +41,7 @@ import numpy as np
 
 from qrts_swarm import __version__
 from qrts_swarm.core.config import Config, LearningConfig
-from qrts_swarm.core.metrics import convergence_iteration, mcr, movmean, srp, srp_per_episode
+from qrts_swarm.core.metrics import convergence_iteration, final_mcr, mcr, movmean, settled_iteration, srp, srp_per_episode
 from qrts_swarm.core.tracks import create_track
 from qrts_swarm.engine import rundir
 
@@ -97,20 +97,32 @@ class RunSpec:
     switch_to: str | None = None  # Fig. 10: the track that replaces `track` mid-run
     dynamic_repeats: int = 0
     seed: int = 0
+    changes: dict = dataclasses.field(default_factory=dict)  # config changes over the base (a study arm)
+    extra_evaluation_starts: tuple[str, ...] = ()  # Table 2 again from these Config.RESETS: "evaluation_<start>"
 
     def config(self) -> Config:
-        return Config(agents=self.agents, iterations=self.iterations, episodes=self.episodes, track=self.track,
-                      seed=self.seed, aggregation="coordinator", learning=LearningConfig(step_delay=self.step_delay))
+        cfg = Config(agents=self.agents, iterations=self.iterations, episodes=self.episodes, track=self.track,
+                     seed=self.seed, aggregation="coordinator", learning=LearningConfig(step_delay=self.step_delay))
+        return Config.from_dict(_merged(cfg.to_dict(), self.changes)) if self.changes else cfg
 
     def ticks(self) -> int:
-        """Every tick this run simulates: training, evaluation and dynamic repeats."""
-        return self.iterations * (self.episodes + self.evaluation_episodes + 2 * self.dynamic_repeats)
+        """Every tick this run simulates: training, evaluations and dynamic repeats."""
+        evaluations = self.evaluation_episodes * (1 + len(self.extra_evaluation_starts))
+        return self.iterations * (self.episodes + evaluations + 2 * self.dynamic_repeats)
 
     def estimated_s(self, ticks_per_s: dict[int, float] | None = None) -> float:
         rate = (ticks_per_s or {}).get(self.agents)
         if rate:
             return self.ticks() / rate
         return self.ticks() * (SECONDS_PER_TICK[0] + SECONDS_PER_TICK[1] * self.agents)
+
+
+def _merged(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
+    """`base` with the (nested) keys of `changes` replaced."""
+    merged = dict(base)
+    for key, value in changes.items():
+        merged[key] = _merged(base[key], value) if isinstance(value, dict) and isinstance(base.get(key), dict) else value
+    return merged
 
 
 # ---- the experiments, top to bottom ----------------------------------------------------------
@@ -205,7 +217,7 @@ def execute(spec: RunSpec) -> dict[str, Any]:
     trained = train(cfg, on_progress=lambda tick, _: _report(spec.name, tick))
     window = rundir.smoothing_window(cfg.agents, trained.ticks)
     smoothed = movmean(mcr(trained.rewards), window)
-    converged = convergence_iteration(smoothed)
+    converged = convergence_iteration(smoothed, window)
     stride = max(1, trained.ticks // CURVE_POINTS)
     result: dict[str, Any] = {
         "spec": dataclasses.asdict(spec),
@@ -216,10 +228,11 @@ def execute(spec: RunSpec) -> dict[str, Any]:
         "mcr_window": window,
         "mcr_iteration": (np.arange(0, trained.ticks, stride) + 1).tolist(),  # 1-based, as on the paper's axes
         "mcr_smoothed": smoothed[::stride].round(5).tolist(),
-        "mcr_final": round(float(smoothed[-1]), 5),  # the right end of the plotted curve
+        "mcr_final": round(final_mcr(mcr(trained.rewards), window), 5),
         "convergence_iteration": converged,
         "convergence_reason": None if converged is not None else
-        "the smoothed MCR has not settled on its final plateau before the last 10 % of the run",
+        "the smoothed MCR does not rise from its first full window to its last 10 %",
+        "convergence_iteration_settled": settled_iteration(smoothed),
         "srp_train": round(srp(trained.inside), 3),
         "srp_per_episode": srp_per_episode(trained.inside, cfg.iterations).round(3).tolist(),
         "avoidance_share": round(float(trained.avoiding.mean()), 5),
@@ -229,6 +242,9 @@ def execute(spec: RunSpec) -> dict[str, Any]:
     if spec.evaluation_episodes:
         result["evaluation"] = _evaluate(spec, cfg, trained.q_local, done)
         done += spec.evaluation_episodes * spec.iterations
+        for start in spec.extra_evaluation_starts:
+            result[f"evaluation_{start}"] = _evaluate(spec, cfg.replace(reset=start), trained.q_local, done)
+            done += spec.evaluation_episodes * spec.iterations
     if spec.switch_to:
         result["dynamic"] = _dynamic(spec, cfg, trained.q_local, done)
     return result
@@ -321,7 +337,8 @@ def finished_run(run_dir: Path, spec: RunSpec) -> dict[str, Any] | None:
         saved = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    if not isinstance(saved, dict) or saved.get("version") != __version__ or saved.get("spec") != dataclasses.asdict(spec):
+    as_saved = json.loads(json.dumps(dataclasses.asdict(spec)))  # tuples read back as lists
+    if not isinstance(saved, dict) or saved.get("version") != __version__ or saved.get("spec") != as_saved:
         return None
     return saved
 
@@ -349,6 +366,9 @@ def _run_pool(runs: list[RunSpec], jobs: int, progress: bool, run_dir: Path | No
                     if run_dir is not None:
                         rundir.write_json(run_dir / f"{spec.name}.json", results[spec.name])
                     bar.update(spec.name, spec.ticks())
+                    if not progress:  # a log line per finished run, for runs in the background
+                        print(f"{time.strftime('%H:%M:%S')} done {spec.name} ({len(results)}/{len(runs)}, "
+                              f"{results[spec.name]['ticks_per_s']:,.0f} ticks/s)", flush=True)
         except BaseException:  # a failed run or Ctrl-C: do not start the runs still queued
             pool.shutdown(wait=False, cancel_futures=True)
             raise

@@ -140,3 +140,93 @@ def _dynamic(results, runs, experiment) -> plt.Figure:
         curve_ax.legend(lines, [ln.get_label() for ln in lines], fontsize=8, loc="lower left")
     fig.suptitle(f"{experiment['paper']}: dynamic track, 4 agents, D = 1, greedy from the trained tables")
     return fig
+
+
+# ---- the reproduction study (ops/study.py) ---------------------------------------------------
+
+STUDY_FIGURES = {"readings": "study_readings.png", "sharing": "study_sharing.png",
+                 "certificates": "study_certificates.png", "srp": "study_srp.png", "table2": "study_table2.png"}
+
+
+def write_study_figures(results: dict[str, Any], out: Path) -> list[Path]:
+    """The study's PNGs (STUDY_FIGURES) into `out`: curves as the median over seeds, the min-max band shaded."""
+    draw = {"readings": lambda: _study_mcr(results, ["text", "figures"], (1, 4, 8), "the two readings of epsilon"),
+            "sharing": lambda: _study_mcr(results, ["figures", "figures_independent"], (4, 8),
+                                          "Q-RTS against independent learners (figures' reading)", single="figures"),
+            "certificates": lambda: _study_mcr(results, ["figures", "figures_cert2", "figures_local"], (4, 8),
+                                               "the certificate arms (figures' reading)"),
+            "srp": lambda: _study_srp(results), "table2": lambda: _study_table2(results)}
+    written = []
+    for key, name in STUDY_FIGURES.items():
+        _save(draw[key](), out / name)
+        written.append(out / name)
+    return written
+
+
+def _seed_runs(results: dict[str, Any], arm: str, agents: int) -> list[dict[str, Any]]:
+    return [results["runs"][f"{arm}_a{agents}_s{seed}"] for seed in results["arms"][arm]["seeds"]]
+
+
+def _band(ax: plt.Axes, x: Any, curves: list[list[float]], label: str, color: str | None = None) -> str:
+    stacked = np.asarray(curves, dtype=float)
+    (line,) = ax.plot(x, np.median(stacked, axis=0), lw=1.3, label=label, color=color)
+    ax.fill_between(x, stacked.min(axis=0), stacked.max(axis=0), color=line.get_color(), alpha=0.18, lw=0)
+    return line.get_color()
+
+
+def _study_mcr(results, arms: list[str], agents: tuple[int, ...], title: str, single: str | None = None) -> plt.Figure:
+    fig, axes = plt.subplots(1, len(agents), figsize=(5.2 * len(agents), 4.0), dpi=110, squeeze=False)
+    for ax, n in zip(axes[0], agents):
+        if single is not None:
+            runs = _seed_runs(results, single, 1)
+            _band(ax, runs[0]["mcr_iteration"], [r["mcr_smoothed"] for r in runs], "1 agent", color="0.55")
+        for arm in arms:
+            runs = _seed_runs(results, arm, n)
+            median = results["arms"][arm]["convergence_iteration"][str(n)]["median"]
+            color = _band(ax, runs[0]["mcr_iteration"], [r["mcr_smoothed"] for r in runs],
+                          f"{arm} (convergence {f'{median:,.0f}' if median is not None else 'none'})")
+            if median is not None:
+                ax.axvline(median, color=color, ls="--", lw=0.8)
+        ax.set_title(f"{n} agent{'s' * (n > 1)}", fontsize=10)
+        ax.set_xlabel("iteration")
+        ax.set_ylabel(f"MCR (movmean, k = {runs[0]['mcr_window']:,})")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    seeds = len(results["arms"][arms[0]]["seeds"])
+    fig.suptitle(f"MCR, {title}: median over {seeds} seeds, min-max band; dashed = median convergence (90 % of the rise)",
+                 fontsize=10)
+    return fig
+
+
+def _study_srp(results) -> plt.Figure:
+    episodes = results["protocol"]["srp_episodes"]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.0), dpi=110)
+    for ax, n in zip(axes, (1, 4, 8)):
+        for arm in ("text", "figures"):
+            runs = _seed_runs(results, arm, n)
+            _band(ax, np.arange(1, episodes + 1), [r["srp_per_episode"][:episodes] for r in runs], arm)
+        target = {"1": 90, "4": 93, "8": 98}[str(n)]
+        ax.axhline(target, color="k", ls=":", lw=0.8, label=f"paper's Fig. 9 ({target} %)")
+        ax.set(title=f"{n} agent{'s' * (n > 1)}", xlabel="training episode", ylabel="SRP (%)", ylim=(0, 102))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle("Fig. 9 over seeds: training SRP per episode, median and min-max band", fontsize=10)
+    return fig
+
+
+def _study_table2(results) -> plt.Figure:
+    rows = []
+    for arm, summary in results["arms"].items():
+        for key, start in (("srp_final", "arena"), ("srp_final_track", "track")):
+            for n, entry in summary.get(key, {}).items():
+                rows.append((f"{arm}\n{n} ag., {start}", entry, results["paper"]["srp_final"][n]["mean"]))
+    fig, ax = plt.subplots(figsize=(max(8.0, 0.55 * len(rows)), 4.6), dpi=110)
+    for i, (_, entry, paper) in enumerate(rows):
+        ax.errorbar(i, entry["mean"], yerr=entry["std"], fmt="o", color="tab:blue", capsize=3)
+        ax.plot(np.full(len(entry["by_seed"]), i + 0.18), entry["by_seed"], ".", color="tab:gray", ms=4)
+        ax.plot(i, paper, "*", color="tab:red", ms=8)
+    ax.set_xticks(range(len(rows)), [r[0] for r in rows], fontsize=6, rotation=90)
+    ax.set_ylabel("final SRP, greedy (%)")
+    ax.set_title("Table 2 over seeds: mean ± std across seeds (blue), each seed (grey), the paper (red star)", fontsize=10)
+    ax.grid(alpha=0.3, axis="y")
+    return fig
