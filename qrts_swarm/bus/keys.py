@@ -28,6 +28,8 @@ PREFIX = "qrts"
 ROLES = ("world", "agent", "coordinator", "launcher", "monitor", "router")
 ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
 ALL_TARGETS = "all"  # ctl target meaning every node
+# the one node of each singleton role has the role's name as its id
+WORLD_ID, COORDINATOR_ID, LAUNCHER_ID = "world", "coordinator", "launcher"
 
 
 class BadKey(ValueError):

@@ -91,7 +91,7 @@ def run_inprocess(cfg: Config, out: Path, *, run_id: str | None = None, progress
 
     previous = signal.signal(signal.SIGINT, on_sigint)
     try:
-        with _progress(progress, cfg.episodes * cfg.iterations) as report:
+        with ProgressBar(progress, cfg.episodes * cfg.iterations) as report:
             result = train(cfg, pose_every=POSE_EVERY, on_progress=report, stop=lambda: interrupted["flag"])
     finally:
         signal.signal(signal.SIGINT, previous)
@@ -102,7 +102,7 @@ def run_inprocess(cfg: Config, out: Path, *, run_id: str | None = None, progress
     return summary
 
 
-class _progress:
+class ProgressBar:
     """A rich progress bar with tick rate and MCR, or nothing."""
 
     def __init__(self, enabled: bool, total: int):

@@ -35,7 +35,6 @@ from qrts_swarm.nodes.common import (DEFAULT_DEADLINE_S, POLL_S, MemberTables, N
                                      WorldStarts, fetch_config, from_member, run_q_bound, table_digest)
 
 log = logging.getLogger("qrts_swarm.nodes.agent")
-COORDINATOR_ID = "coordinator"
 CHECKPOINT_EVERY = 1000
 START_WAIT_S = 10.0  # for the world's / coordinator's token before the warm-start queries (then go on anyway)
 NO_ROWS = np.zeros(0, dtype=np.int64)
@@ -156,7 +155,7 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
 
             def barrier(acted: bool) -> None:  # every row message of tick t in: the view is the engine's after t
                 if mode == "coordinator":
-                    loop.barrier(t, {COORDINATOR_ID}, "coordinator", apply, lambda m: COORDINATOR_ID, acted)
+                    loop.barrier(t, {keys.COORDINATOR_ID}, "coordinator", apply, lambda m: keys.COORDINATOR_ID, acted)
                 elif mode == "p2p":
                     loop.barrier(t, set(members) - {agent_id}, "agent", apply, lambda m: m["agent"], acted)
                     swarm.refresh()

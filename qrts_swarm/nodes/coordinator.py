@@ -21,13 +21,12 @@ from qrts_swarm.nodes.common import (DEFAULT_DEADLINE_S, POLL_S, MemberTables, N
                                      from_member, run_q_bound, table_digest)
 
 log = logging.getLogger("qrts_swarm.nodes.coordinator")
-COORDINATOR_ID = "coordinator"
 CHECKPOINT_EVERY = 1000
 
 
 def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
           deadline_s: float = DEFAULT_DEADLINE_S, checkpoint_every: int = CHECKPOINT_EVERY) -> int:
-    bus = Bus.open(opts, run_id, "coordinator", COORDINATOR_ID, q_bound=run_q_bound(cfg), token=False)
+    bus = Bus.open(opts, run_id, "coordinator", keys.COORDINATOR_ID, q_bound=run_q_bound(cfg), token=False)
     node = NodeRuntime(bus, out)
     swarm = MemberTables()
     state = {"tick": 0}
@@ -39,7 +38,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
 
         def whole_table() -> dict:
             with swarm.lock:
-                return {"tick": state["tick"], "owner": COORDINATOR_ID, "q": swarm.view.copy()}
+                return {"tick": state["tick"], "owner": keys.COORDINATOR_ID, "q": swarm.view.copy()}
 
         bus.serve(keys.qsw_table(run_id), "table", whole_table)
 

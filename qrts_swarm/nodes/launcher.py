@@ -35,7 +35,7 @@ from qrts_swarm.core.config import Config
 from qrts_swarm.core.qrts import swarm_aggregate
 from qrts_swarm.core.state import N_ACTIONS, N_STATES
 from qrts_swarm.engine import rundir
-from qrts_swarm.engine.run import _progress, new_run_id, summarize, write_results
+from qrts_swarm.engine.run import ProgressBar, new_run_id, summarize, write_results
 from qrts_swarm.engine.train import TrainResult
 from qrts_swarm.nodes.agent import checkpoint_path
 from qrts_swarm.nodes.common import DEFAULT_DEADLINE_S, PARENT_ENV, agent_index, run_q_bound
@@ -44,7 +44,6 @@ from qrts_swarm.nodes.world import load_record
 log = logging.getLogger("qrts_swarm.nodes.launcher")
 GRACE_S = 2.0  # SIGTERM -> SIGKILL
 ROUTER_READY_S = 30.0
-LAUNCHER_ID = "launcher"
 WORLD_GONE_S = 120.0  # a world killed by a signal and not spawned again within this long ends the run
 CTL_OPS = ("list", "spawn", "kill", "stop", "cont")
 SIGNALS = {"kill": signal.SIGKILL, "stop": signal.SIGSTOP, "cont": signal.SIGCONT, "term": signal.SIGTERM}
@@ -142,7 +141,7 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
         for agent in agent_ids:
             children.start(agent, ["agent", *common, *timing, "--id", agent, "--checkpoint-every", str(checkpoint_every)])
         children.start("world", ["world", *common, *timing])
-        bus = Bus.open(SessionOptions(mode="client", connect=[endpoint]), run_id, "launcher", LAUNCHER_ID,
+        bus = Bus.open(SessionOptions(mode="client", connect=[endpoint]), run_id, "launcher", keys.LAUNCHER_ID,
                        q_bound=run_q_bound(cfg), token=False)
         world_metrics = Inbox()
         bus.subscribe(keys.metrics(run_id, "world", "world"), "metrics", world_metrics)
@@ -153,7 +152,7 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
         bus.declare_token()
         started = False
         last_mcr = None
-        with _progress(progress, cfg.episodes * cfg.iterations) as report:
+        with ProgressBar(progress, cfg.episodes * cfg.iterations) as report:
             while not supervisor.world_done() and not interrupted["flag"]:
                 item = world_metrics.get(0.05)
                 supervisor.serve_requests()
@@ -197,7 +196,7 @@ class Supervisor:
     def __init__(self, bus: Bus, children: Children, commands: dict[str, Any]):
         self.bus, self.children, self.commands = bus, children, commands
         self.requests, self.fault_requests, self.metrics = Inbox(), Inbox(), Inbox()
-        bus.subscribe(keys.ctl(bus.run_id, LAUNCHER_ID), "ctl", self.requests)
+        bus.subscribe(keys.ctl(bus.run_id, keys.LAUNCHER_ID), "ctl", self.requests)
         bus.subscribe(keys.ctl(bus.run_id, keys.ALL_TARGETS), "ctl", self.requests)
         bus.subscribe(keys.fault(bus.run_id), "fault", self.fault_requests)
         bus.subscribe(keys.metrics_all(bus.run_id), "metrics", self.metrics)
@@ -272,7 +271,7 @@ class Supervisor:
         for member in self.membership.history():
             if member.role != "monitor":  # the ops tools themselves (monitor, ctl, fault sessions)
                 rows[member.node_id] = {"id": member.node_id, "role": member.role, "alive": member.alive}
-        rows[LAUNCHER_ID] = {"id": LAUNCHER_ID, "role": "launcher", "alive": True, "pid": os.getpid(),
+        rows[keys.LAUNCHER_ID] = {"id": keys.LAUNCHER_ID, "role": "launcher", "alive": True, "pid": os.getpid(),
                              "host": self._host, "running": True, "started_by": "self"}
         for (role, node_id), metrics in self.seen.items():
             rows.setdefault(node_id, {"id": node_id, "role": role, "alive": False}).update(

@@ -36,7 +36,6 @@ from qrts_swarm.nodes.common import (CONFIG_REQUEST, DEFAULT_DEADLINE_S, POLL_S,
                                      config_as_data, run_q_bound)
 
 log = logging.getLogger("qrts_swarm.nodes.world")
-WORLD_ID = "world"
 REALTIME_HZ = 30.0
 SETTLE_S = 0.3  # declarations travel in ms; this margin makes "token seen" imply "subscribers known"
 START_TIMEOUT_S = 60.0
@@ -49,7 +48,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
           deadline_s: float = DEFAULT_DEADLINE_S, start_timeout_s: float = START_TIMEOUT_S,
           snapshot_every: int = SNAPSHOT_EVERY) -> int:
     """Run the world until cfg.episodes x cfg.iterations ticks or a stop signal; returns the ticks run."""
-    bus = Bus.open(opts, run_id, "world", WORLD_ID, q_bound=run_q_bound(cfg), token=False)
+    bus = Bus.open(opts, run_id, "world", keys.WORLD_ID, q_bound=run_q_bound(cfg), token=False)
     node = NodeRuntime(bus, out)
     acts = Inbox()
     bus.subscribe(keys.act_all(run_id), "act", acts)

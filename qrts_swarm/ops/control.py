@@ -23,7 +23,6 @@ from typing import Any
 
 from qrts_swarm.bus import Bus, BusError, Inbox, Membership, SessionOptions, keys
 
-LAUNCHER_ID = "launcher"  # nodes.launcher.LAUNCHER_ID (ops does not import nodes)
 REQUEST_TIMEOUT_S = 5.0
 RESEND_EVERY_S = 0.5
 
@@ -81,7 +80,7 @@ def new_request_id() -> str:
     return f"r{int(time.time() * 1000)}-{secrets.token_hex(4)}"
 
 
-def request(bus: Bus, op: str, args: dict[str, Any] | None = None, *, target: str = LAUNCHER_ID,
+def request(bus: Bus, op: str, args: dict[str, Any] | None = None, *, target: str = keys.LAUNCHER_ID,
             timeout: float = REQUEST_TIMEOUT_S) -> dict[str, Any]:
     """Send one ctl directive to `target` and return the reply's result; OpsError if refused or unanswered."""
     request_id = new_request_id()
