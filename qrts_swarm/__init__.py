@@ -6,7 +6,7 @@ Layers (each depends only on those above it):
   engine  the in-process simulation loop
   bus     Zenoh sessions, keys, codec (the only layer that imports zenoh)
   nodes   one module per process role
-  ops     monitor, control, faults, experiments, plots, benchmarks, export
+  ops     live tools (control, monitor, faults), analysis (experiments, figures), bench, export
   cli     the `qrts-swarm` command
 """
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Benchmarks as a script: the same code as `qrts-swarm bench` (qrts_swarm.ops.bench).
+"""Benchmarks as a script: the same code as `qrts-swarm bench` (qrts_swarm.ops.bench.benchmarks).
 
     python scripts/bench.py [--json] [--quick] [--only NAME ...]
 """

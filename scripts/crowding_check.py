@@ -14,7 +14,7 @@ from pathlib import Path
 from qrts_swarm.core.metrics import srp_per_episode
 from qrts_swarm.engine import rundir
 from qrts_swarm.engine.train import train
-from qrts_swarm.ops.experiments import EVALUATION_SEED_OFFSET, FULL, training_run
+from qrts_swarm.ops.analysis.experiments import EVALUATION_SEED_OFFSET, FULL, training_run
 
 
 def main() -> None:

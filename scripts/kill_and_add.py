@@ -1,4 +1,4 @@
-"""Kill an agent of a live run and add a new one, through the Python API (qrts_swarm.ops).
+"""Kill an agent of a live run and add a new one, through the Python API (qrts_swarm.ops.live).
 
     python scripts/kill_and_add.py runs/latest a1
 
@@ -8,7 +8,7 @@ fresh agent (the first free id a<k>), waits until it is a member, and prints the
 
 import sys
 
-from qrts_swarm.ops.control import Control
+from qrts_swarm.ops.live.control import Control
 
 run_dir, victim = sys.argv[1], sys.argv[2]
 with Control(run_dir) as ctl:

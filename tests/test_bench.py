@@ -6,7 +6,7 @@ import json
 from click.testing import CliRunner
 
 from qrts_swarm.cli.main import cli
-from qrts_swarm.ops import bench
+from qrts_swarm.ops.bench import benchmarks as bench
 
 
 def check_figure(figure):

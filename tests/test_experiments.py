@@ -6,8 +6,8 @@ import pytest
 from click.testing import CliRunner
 
 from qrts_swarm.cli.main import cli
-from qrts_swarm.ops import experiments as ops
-from qrts_swarm.ops.report import write_report
+from qrts_swarm.ops.analysis import experiments as ops
+from qrts_swarm.ops.analysis.report import write_report
 
 FIGURES = ("fig6_step_delay_1.png", "fig7_step_delay_4.png", "fig8_agents.png", "fig9_srp.png", "fig10_dynamic.png",
            "table2.png")

@@ -1,4 +1,4 @@
-"""The reproduction study (ops/study.py): the declared grid, the arms as config files, the --quick pipeline."""
+"""The reproduction study (ops/analysis/study.py): the declared grid, the arms as config files, the --quick pipeline."""
 
 import json
 
@@ -7,7 +7,7 @@ from click.testing import CliRunner
 
 from qrts_swarm.cli.main import cli, load_config
 from qrts_swarm.core.config import Config
-from qrts_swarm.ops import study
+from qrts_swarm.ops.analysis import study
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -246,7 +246,7 @@ def _sub_run_option(f):
 
 def _ops_call(action):
     """Run one ops action; an OpsError (no launcher, refused directive, bad --run) is one line, exit 2."""
-    from qrts_swarm.ops.control import OpsError
+    from qrts_swarm.ops.live.control import OpsError
 
     try:
         return action()
@@ -268,7 +268,7 @@ def ctl(ctx, run, session_options) -> None:
 
 
 def _control(run, session_options):
-    from qrts_swarm.ops.control import Control
+    from qrts_swarm.ops.live.control import Control
 
     return _ops_call(lambda: Control(run, session_options))
 
@@ -332,7 +332,7 @@ for _op, _what in SIGNALS:
 @add_click_options
 def monitor(run, as_json, once, interval, session_options) -> None:
     """Live view of every node of a run (rich table; --json for scripts)."""
-    from qrts_swarm.ops import monitor as ops
+    from qrts_swarm.ops.live import monitor as ops
 
     if once:
         view = _ops_call(lambda: ops.snapshot(run, session_options, listen_s=max(1.2, interval)))
@@ -366,7 +366,7 @@ def fault(ctx, run, session_options) -> None:
 
 
 def _faults(run, session_options):
-    from qrts_swarm.ops.faults import Faults
+    from qrts_swarm.ops.live.faults import Faults
 
     return _ops_call(lambda: Faults(run, session_options))
 
@@ -436,7 +436,7 @@ for _op, _what in SIGNALS:
 @click.option("--json", "as_json", is_flag=True, help="Print the report as one JSON object.")
 def chaos(run, duration, seed, kinds, as_json, session_options) -> None:
     """A random (seeded) schedule of faults, each held and healed; a report of what it cost."""
-    from qrts_swarm.ops.faults import CHAOS_KINDS, report_json
+    from qrts_swarm.ops.live.faults import CHAOS_KINDS, report_json
 
     chosen = tuple(k for k in kinds.split(",") if k)
     unknown = [k for k in chosen if k not in CHAOS_KINDS]
@@ -478,7 +478,7 @@ def _experiment_command(name: str, summary: str) -> None:
     @click.option("--dry-run", is_flag=True, help="Print the runs and the estimated wall time; run nothing.")
     @click.option("--quiet", is_flag=True, help="No progress bar.")
     def command(quick, out, seed, jobs, dry_run, quiet) -> None:
-        from qrts_swarm.ops import experiments as ops
+        from qrts_swarm.ops.analysis import experiments as ops
 
         if jobs < 1:
             fail(f"--jobs {jobs}: use at least 1 worker")
@@ -507,7 +507,7 @@ def _experiment_command(name: str, summary: str) -> None:
 
 
 def _register_experiments() -> None:
-    from qrts_swarm.ops.experiments import ALL, EXPERIMENTS
+    from qrts_swarm.ops.analysis.experiments import ALL, EXPERIMENTS
 
     for name, exp in EXPERIMENTS.items():
         _experiment_command(name, f"{exp.paper}: {exp.summary}")
@@ -525,8 +525,8 @@ _register_experiments()
 @click.option("--dry-run", is_flag=True, help="Print the grid and the estimated wall time; run nothing.")
 @click.option("--quiet", is_flag=True, help="No progress bars: one line per finished run.")
 def experiment_study(quick, out, jobs, dry_run, quiet) -> None:
-    """The reproduction study (docs/results.md): the arms of ops/study.py at 1, 4 and 8 agents over seeds."""
-    from qrts_swarm.ops import study
+    """The reproduction study (docs/results.md): the arms of ops/analysis/study.py at 1, 4 and 8 agents over seeds."""
+    from qrts_swarm.ops.analysis import study
 
     if jobs < 1:
         fail(f"--jobs {jobs}: use at least 1 worker")
@@ -558,14 +558,14 @@ def experiment_study(quick, out, jobs, dry_run, quiet) -> None:
               help="Markdown page to write; its figures go to figures/ beside it.")
 def experiment_report(results_file, out) -> None:
     """Write the results page (and redraw its figures) from a results.json."""
-    from qrts_swarm.ops.report import write_report
+    from qrts_swarm.ops.analysis.report import write_report
 
     click.echo(f"wrote {write_report(_load_results(results_file), Path(out))}")
 
 
 def _load_results(results_file: str) -> dict[str, Any]:
     """A results.json of `qrts-swarm experiment`, or one line naming what is wrong with the file."""
-    from qrts_swarm.ops.experiments import RESULTS_SCHEMA
+    from qrts_swarm.ops.analysis.experiments import RESULTS_SCHEMA
 
     results = read_json(results_file, "--results")
     if not isinstance(results, dict) or results.get("schema") != RESULTS_SCHEMA:
@@ -579,7 +579,7 @@ def _load_results(results_file: str) -> dict[str, Any]:
 @click.option("--only", multiple=True, help="Run only this benchmark (repeatable): world_step, certificate, train, ...")
 def bench(as_json, quick, only) -> None:
     """Benchmarks beside rps (the Robotarium simulator): world step, certificate, training throughput."""
-    from qrts_swarm.ops.bench import REGISTRY, format_report, run_benchmarks
+    from qrts_swarm.ops.bench.benchmarks import REGISTRY, format_report, run_benchmarks
 
     unknown = [name for name in only if name not in REGISTRY]
     if unknown:
@@ -602,7 +602,7 @@ def bench(as_json, quick, only) -> None:
 def export_robotarium_command(q_file, agents, out, iterations, track, seed) -> None:
     """Write ONE self-contained script the Robotarium accepts (rps + numpy), carrying the table."""
     from qrts_swarm.engine.rundir import CheckpointError
-    from qrts_swarm.ops.export import export_robotarium
+    from qrts_swarm.ops.export.robotarium import export_robotarium
 
     try:
         path = export_robotarium(Path(q_file), agents=agents, out=Path(out), iterations=iterations, track=track,

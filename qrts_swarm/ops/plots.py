@@ -1,4 +1,4 @@
-"""The paper's figures drawn from results.json alone (ops/experiments.py writes it), matplotlib Agg.
+"""The paper's figures drawn from results.json alone (ops/analysis/experiments.py writes it), matplotlib Agg.
 
     write_figures(results, Path("docs/figures"))   # every figure the results hold data for
 
@@ -142,7 +142,7 @@ def _dynamic(results, runs, experiment) -> plt.Figure:
     return fig
 
 
-# ---- the reproduction study (ops/study.py) ---------------------------------------------------
+# ---- the reproduction study (ops/analysis/study.py) ---------------------------------------------------
 
 STUDY_FIGURES = {"readings": "study_readings.png", "sharing": "study_sharing.png",
                  "certificates": "study_certificates.png", "srp": "study_srp.png", "table2": "study_table2.png"}

@@ -18,9 +18,9 @@ from typing import Callable, TypeVar
 import pytest
 
 from qrts_swarm.bus import Inbox, keys
-from qrts_swarm.ops.control import OpsError
-from qrts_swarm.ops.faults import Faults
-from qrts_swarm.ops.monitor import Monitor
+from qrts_swarm.ops.live.control import OpsError
+from qrts_swarm.ops.live.faults import Faults
+from qrts_swarm.ops.live.monitor import Monitor
 from processes import processes_with  # tests/processes.py
 
 T = TypeVar("T")

@@ -1,6 +1,6 @@
 """A live view of a run from its bus: every node's liveliness and metrics, and swarm figures.
 
-    from qrts_swarm.ops.monitor import snapshot, watch
+    from qrts_swarm.ops.live.monitor import snapshot, watch
     view = snapshot("runs/first")                 # one dict (below), after ~1 s of listening
     for view in watch("runs/first", interval=1.0):  # one dict a second until the loop breaks
         print(view["tick"], [m["id"] for m in view["members"] if m["alive"]])
@@ -23,7 +23,7 @@ from collections import Counter, defaultdict
 from typing import Any, Iterator
 
 from qrts_swarm.bus import Bus, Inbox, Membership, SessionOptions, keys
-from qrts_swarm.ops.control import RunRef, open_bus, resolve
+from qrts_swarm.ops.live.control import RunRef, open_bus, resolve
 
 RATE_FIELDS = (("msgs_in", "msgs_in_per_s"), ("msgs_out", "msgs_out_per_s"), ("bytes_in", "bytes_in_per_s"),
                ("bytes_out", "bytes_out_per_s"))

@@ -1,6 +1,6 @@
 """Fault injection in a live run: link faults and partitions applied by every node's bus, signals via the launcher.
 
-    from qrts_swarm.ops.faults import Faults
+    from qrts_swarm.ops.live.faults import Faults
     with Faults("runs/first") as faults:
         faults.link(src="a0", dst="a1", rate=0.3)       # a1 drops 30 % of what it receives from a0
         faults.link(src="*", dst="*", rate=0.3, channel="q")  # every node drops 30 % of the Q-row messages
@@ -13,7 +13,7 @@ A directive is one `fault` message on `fault/req`; every node applies it to its 
 with its active faults; `inject` returns those replies once every live node answered (re-sending
 the same directive, which is idempotent, until then or the timeout). A directive applies to the
 nodes live when it is sent: a node started later starts without faults (send it again). kill / stop / cont are
-real signals sent by the launcher (ops.control). The launcher records every directive in
+real signals sent by the launcher (ops.live.control). The launcher records every directive in
 summary.json "faults".
 
 Chaos report (`chaos`), figures defined:
@@ -35,8 +35,8 @@ from typing import Any
 import numpy as np
 
 from qrts_swarm.bus import Inbox, keys
-from qrts_swarm.ops.control import Control, OpsError, new_request_id
-from qrts_swarm.ops.monitor import Monitor
+from qrts_swarm.ops.live.control import Control, OpsError, new_request_id
+from qrts_swarm.ops.live.monitor import Monitor
 
 REPLY_TIMEOUT_S = 3.0
 RESEND_EVERY_S = 0.5

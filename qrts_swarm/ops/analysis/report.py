@@ -1,4 +1,4 @@
-"""docs/results.md from a results.json (ops/experiments.py), so no figure on the page is typed by hand.
+"""docs/results.md from a results.json (ops/analysis/experiments.py), so no figure on the page is typed by hand.
 
     write_report(json.load(open("runs/paper/results.json")), Path("docs/results.md"))
 
@@ -14,7 +14,7 @@ from typing import Any
 
 from qrts_swarm.engine.rundir import atomic_write_bytes
 from qrts_swarm.ops import plots
-from qrts_swarm.ops.experiments import srp_landmarks
+from qrts_swarm.ops.analysis.experiments import srp_landmarks
 
 FULL_COMMAND = "qrts-swarm experiment paper --out runs/paper"
 REPORT_COMMAND = "qrts-swarm experiment report --results runs/paper/results.json --out docs/results.md"

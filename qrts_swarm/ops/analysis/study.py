@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from qrts_swarm.engine import rundir
-from qrts_swarm.ops.experiments import PAPER, RunSpec, _run_pool, estimate_wall_s, finished_run
+from qrts_swarm.ops.analysis.experiments import PAPER, RunSpec, _run_pool, estimate_wall_s, finished_run
 
 STUDY_SCHEMA = "qrts-swarm/study/1"
 REPRODUCTION_ARM = "figures"

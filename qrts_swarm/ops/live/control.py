@@ -1,6 +1,6 @@
 """Control of a live run from another process: find it, join its bus, ask its launcher to spawn/kill/stop/cont.
 
-    from qrts_swarm.ops.control import Control
+    from qrts_swarm.ops.live.control import Control
     with Control("runs/first") as ctl:            # a run directory (run.json) or a run id with connect=[...]
         ctl.kill("a1")                            # SIGKILL, through the launcher (the supervisor)
         ctl.spawn("a1")                           # a new agent process with that id (it resumes its checkpoint)

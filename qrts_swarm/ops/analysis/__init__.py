@@ -1,0 +1,1 @@
+"""analysis: the paper's experiments, the reproduction study, the results page and every figure."""

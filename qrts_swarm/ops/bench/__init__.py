@@ -1,0 +1,1 @@
+"""bench: benchmarks beside rps (the Robotarium simulator) and of the distributed bus (benchmarks.py)."""

@@ -1,0 +1,1 @@
+"""live: tools that join a running swarm's bus: control (ctl), monitor, faults."""
