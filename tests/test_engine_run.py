@@ -16,6 +16,7 @@ from qrts_swarm.core.qrts import swarm_aggregate
 from qrts_swarm.engine import rundir
 from qrts_swarm.engine.run import run_inprocess
 from qrts_swarm.engine.train import train
+from qrts_swarm.ops.analysis.figures import run_directory_pictures
 
 SHORT = dict(episodes=2, iterations=300)
 
@@ -69,6 +70,7 @@ def test_evaluation_leaves_the_table_unchanged():
 
 def test_run_directory_has_the_contract_fields(tmp_path):
     summary = run_inprocess(Config(agents=2, episodes=1, iterations=200), tmp_path, progress=False)
+    run_directory_pictures(tmp_path)  # what `qrts-swarm run` does once the engine (data only) is done
     run = json.loads((tmp_path / "run.json").read_text())
     assert run["run_id"] == summary["run_id"] and run["config"]["agents"] == 2
     on_disk = json.loads((tmp_path / "summary.json").read_text())

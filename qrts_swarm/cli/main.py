@@ -116,11 +116,11 @@ def run(config_file, engine, out, quiet, deadline, **overrides) -> None:
 
 
 def _render_run_pictures(out: Path) -> None:
-    """Every run directory gets its pictures (trajectories.png, srp.png); a failure loses no results."""
-    from qrts_swarm.ops.render import RenderError, render_run_directory
+    """Every run directory gets its pictures (mcr.png, trajectories.png, srp.png); a failure loses no results."""
+    from qrts_swarm.ops.analysis.figures import RenderError, run_directory_pictures
 
     try:
-        render_run_directory(out)
+        run_directory_pictures(out)
     except RenderError as exc:
         click.echo(f"qrts-swarm: note: no pictures drawn: {exc}", err=True)
 
@@ -145,7 +145,7 @@ def _checked_id(value: str, what: str) -> str:
 def _serve(serve, *args, **kwargs) -> None:
     """Run a node's loop; bus setup problems are one line, exit 2."""
     from qrts_swarm.bus import BusError
-    from qrts_swarm.nodes.common import setup_logging
+    from qrts_swarm.nodes.runtime import setup_logging
 
     setup_logging()
     try:
@@ -212,7 +212,7 @@ def router(session_options) -> None:
     import threading
 
     from qrts_swarm.bus import BusError, run_router
-    from qrts_swarm.nodes.common import watch_parent
+    from qrts_swarm.nodes.runtime import watch_parent
 
     stop = threading.Event()
     watch_parent(stop)
@@ -623,7 +623,7 @@ def export_robotarium_command(q_file, agents, out, iterations, track, seed) -> N
               help="results.json of an `experiment`: also draw its figures beside --out.")
 def render(run_dir, out, gif, results_file) -> None:
     """Pictures of a run: trajectories (PNG, GIF), MCR and SRP."""
-    from qrts_swarm.ops.render import RenderError, render_run
+    from qrts_swarm.ops.analysis.figures import RenderError, render_run
 
     results = _load_results(results_file) if results_file else None
     out_path = Path(out)

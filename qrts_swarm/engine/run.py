@@ -64,16 +64,13 @@ def summarize(result: TrainResult, *, run_id: str, engine: str, members: list[di
 
 
 def write_results(out: Path, result: TrainResult, summary: dict[str, Any]) -> None:
-    """Everything but run.json: summary, rewards, tables, poses (if recorded) and the MCR plot."""
+    """Everything but run.json: summary, rewards, tables and poses (if recorded): data only; the
+    `run` command draws the pictures from them (ops.analysis.figures.run_directory_pictures)."""
     meta = {"run_id": summary["run_id"], "ticks": result.ticks, "config": result.config.to_dict()}
     rundir.save_tables(out / "tables.npz", result.q_swarm, meta, q_local=result.q_local)
     rundir.write_rewards(out / "rewards.npz", result.rewards, result.inside)
     if result.pose_samples is not None:
         rundir.write_poses(out / "poses.npz", result.pose_samples, result.pose_every, result.avoiding)
-    if result.ticks:
-        rundir.write_mcr_plot(out / "mcr.png", {f"{result.config.agents} agent(s)": mcr(result.rewards)},
-                              f"MCR, {result.config.agents} agent(s), {result.config.aggregation}",
-                              summary["mcr_window"])
     rundir.write_json(out / "summary.json", summary)
 
 

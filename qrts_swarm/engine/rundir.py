@@ -5,7 +5,9 @@
     rewards.npz     per-iteration rewards (T, A) and inside flags (T, A)
     tables.npz      q (S, 3) the swarm table, q_local (A, S, 3), meta (a JSON string)
     poses.npz       poses (T', 3, A) float32 every `every`-th tick, avoiding (T', A) (write_poses)
-    mcr.png         the MCR curve (movmean-smoothed)
+
+The engine writes data only; the pictures beside it (mcr.png, trajectories.png, srp.png) are drawn
+from these files by ops/analysis/figures.py.
 
 Every file is written to a temporary file in the same folder, fsynced, then renamed, so a crash
 never leaves a half-written file under the final name.
@@ -189,28 +191,3 @@ def smoothing_window(n_agents: int, n_ticks: int) -> int:
     """The paper's movmean window (50,000 for one agent, 15,000 for several), capped for short runs."""
     paper = 50_000 if n_agents == 1 else 15_000
     return max(1, min(paper, n_ticks // 10))
-
-
-def write_mcr_plot(path: str | Path, curves: dict[str, np.ndarray], title: str, window: int) -> None:
-    """PNG of movmean-smoothed MCR curves, one line per label."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from qrts_swarm.core.metrics import movmean
-
-    fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
-    for label, mcr in curves.items():
-        ax.plot(np.arange(1, len(mcr) + 1), movmean(mcr, window), label=label, lw=1.4)
-    ax.set_xlabel("iteration")
-    ax.set_ylabel(f"MCR (movmean, k={window:,})")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    if len(curves) > 1:
-        ax.legend()
-    buf = io.BytesIO()
-    fig.tight_layout()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())

@@ -203,7 +203,7 @@ class SwarmParallelEnv(ParallelEnv):
             return None
         if self._world is None:
             raise RuntimeError("render() before reset()")
-        from qrts_swarm.ops import render as drawing
+        from qrts_swarm.ops.analysis import figures as drawing
 
         obs = self._world.observe()
         if self.render_mode == "rgb_array":

@@ -8,7 +8,7 @@ engine.train and, if asked, evaluates its trained tables afterwards (Table 2, Fi
 several experiments share (the D = 1 runs of Figs. 6-9 and Table 2) are run once. Runs go to
 worker processes ("spawn"), largest first; each worker sends back only small data: the
 movmean-smoothed MCR downsampled, per-episode SRP, the evaluation figures. The figures
-(ops/plots.py) and results.json are drawn from those results alone, so `report` can redraw them.
+(ops/analysis/figures.py) and results.json are drawn from those results alone, so `report` can redraw them.
 Each finished run is also written to <out>/runs/<name>.json: the same command run again after an
 interruption (Ctrl-C, a crash, a reboot) redoes only the runs that had not finished.
 
@@ -305,7 +305,7 @@ def _dynamic(spec: RunSpec, cfg: Config, q_local: np.ndarray, done: int) -> dict
 def run_experiments(names: list[str], out: Path, *, quick: bool = False, seed: int = 0, jobs: int = 2,
                     progress: bool = True, command: str = "") -> dict[str, Any]:
     """Run the experiments `names` (or "paper" = all), write their PNGs and results.json into `out`."""
-    from qrts_swarm.ops import plots
+    from qrts_swarm.ops.analysis import figures
 
     unknown = [n for n in names if n not in EXPERIMENTS and n != ALL]
     if unknown:
@@ -324,7 +324,7 @@ def run_experiments(names: list[str], out: Path, *, quick: bool = False, seed: i
                        command=command)
     results["reused_runs"] = sorted(reused)  # finished by an earlier, interrupted invocation: not in wall_s
     out.mkdir(parents=True, exist_ok=True)
-    plots.write_figures(results, out)
+    figures.write_figures(results, out)
     rundir.write_json(out / "results.json", results)
     return results
 

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from qrts_swarm.engine.rundir import atomic_write_bytes
-from qrts_swarm.ops import plots
+from qrts_swarm.ops.analysis import figures as drawing
 from qrts_swarm.ops.analysis.experiments import srp_landmarks
 
 FULL_COMMAND = "qrts-swarm experiment paper --out runs/paper"
@@ -23,7 +23,7 @@ REPORT_COMMAND = "qrts-swarm experiment report --results runs/paper/results.json
 def write_report(results: dict[str, Any], out: Path, figures: Path | None = None) -> Path:
     """Write the results page `out` and its figures (default: `figures/` beside it); returns `out`."""
     figures = figures or out.parent / "figures"
-    plots.write_figures(results, figures)
+    drawing.write_figures(results, figures)
     text = render(results, Path(os.path.relpath(figures, out.parent)).as_posix())
     atomic_write_bytes(out, text.encode())
     return out

@@ -108,7 +108,7 @@ def plan(protocol: StudyProtocol) -> list[RunSpec]:
 def run_study(out: Path, *, quick: bool = False, jobs: int = 2, progress: bool = True,
               command: str = "") -> dict[str, Any]:
     """Run (or resume) the grid into <out>/runs/, then write <out>/results.json and the figures."""
-    from qrts_swarm.ops import plots
+    from qrts_swarm.ops.analysis import figures
 
     protocol = QUICK if quick else FULL
     runs = plan(protocol)
@@ -121,7 +121,7 @@ def run_study(out: Path, *, quick: bool = False, jobs: int = 2, progress: bool =
                        command=command)
     results["reused_runs"] = sorted(reused)
     out.mkdir(parents=True, exist_ok=True)
-    plots.write_study_figures(results, out)
+    figures.write_study_figures(results, out)
     rundir.write_json(out / "results.json", results)
     return results
 
