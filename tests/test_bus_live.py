@@ -22,8 +22,8 @@ from qrts_swarm.bus import keys
 from qrts_swarm.bus.codec import N_STATES, q_bound
 from qrts_swarm.bus.membership import Membership
 from qrts_swarm.bus.node import Bus
-from qrts_swarm.bus.session import (BusError, SessionOptions, add_click_options, free_port, loopback_endpoint,
-                                    open_session, run_router)
+from qrts_swarm.bus.session import BusError, SessionOptions, free_port, loopback_endpoint, open_session, run_router
+from qrts_swarm.cli.options import bus_options
 
 RUN = "live-1"
 BOUND = q_bound(1.0, 0.8)
@@ -282,7 +282,7 @@ def test_click_options_build_session_options(endpoint):
     seen = []
 
     @click.command()
-    @add_click_options
+    @bus_options
     def node(session_options):
         seen.append(session_options)
 

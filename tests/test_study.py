@@ -5,7 +5,8 @@ import json
 import pytest
 from click.testing import CliRunner
 
-from qrts_swarm.cli.main import cli, load_config
+from qrts_swarm.cli.main import cli
+from qrts_swarm.cli.options import load_config
 from qrts_swarm.core.config import Config
 from qrts_swarm.ops.analysis import study
 

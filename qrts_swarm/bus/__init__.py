@@ -11,9 +11,8 @@ from qrts_swarm.bus import keys
 from qrts_swarm.bus.codec import Rejected, decode, encode, q_bound
 from qrts_swarm.bus.membership import Member, Membership
 from qrts_swarm.bus.node import Bus, Inbox, LinkFault
-from qrts_swarm.bus.session import (BusError, SessionOptions, add_click_options, free_port, loopback_endpoint,
-                                    open_session, run_router)
+from qrts_swarm.bus.session import BusError, SessionOptions, free_port, loopback_endpoint, open_session, run_router
 
 __all__ = ["keys", "Rejected", "decode", "encode", "q_bound", "Member", "Membership", "Bus", "Inbox",
-           "LinkFault", "BusError", "SessionOptions", "add_click_options", "free_port", "loopback_endpoint",
+           "LinkFault", "BusError", "SessionOptions", "free_port", "loopback_endpoint",
            "open_session", "run_router"]

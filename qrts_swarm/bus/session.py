@@ -3,11 +3,10 @@
     opts = SessionOptions(mode="peer", listen=[loopback_endpoint(free_port())])
     session = open_session(opts)          # always pair with session.close() (or use `with`)
 
-CLI commands reuse the same options with the `add_click_options` decorator:
+A command line builds them from the values of the five options below with `SessionOptions.from_flags`
+(the `qrts-swarm` commands through cli/options.py's `bus_options`):
 
-    @click.command()
-    @add_click_options
-    def agent(session_options: SessionOptions, ...): ...
+    opts = SessionOptions.from_flags(mode="client", connect=["tcp/127.0.0.1:7447"])
 
 Options (and what they map to in the Zenoh config; the same in every node):
     --mode peer|client|router        mode                        (default peer)
@@ -31,7 +30,7 @@ import signal
 import socket
 import threading
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Sequence
 
 import zenoh
 
@@ -58,6 +57,13 @@ class SessionOptions:
     listen: list[str] = field(default_factory=list)
     config_file: str | None = None
     lease_ms: int = DEFAULT_LEASE_MS
+
+    @classmethod
+    def from_flags(cls, mode: str = "peer", connect: Sequence[str] = (), listen: Sequence[str] = (),
+                   zenoh_config: str | None = None, lease_ms: int = DEFAULT_LEASE_MS) -> "SessionOptions":
+        """The options of --mode, --connect, --listen, --zenoh-config and --lease-ms, checked (`BusError`)."""
+        return cls(mode=mode, connect=list(connect), listen=list(listen), config_file=zenoh_config,
+                   lease_ms=lease_ms).validate()
 
     def validate(self) -> "SessionOptions":
         """Check every option; raise `BusError` naming the first bad one."""
@@ -187,43 +193,6 @@ def run_router(opts: SessionOptions, stop: threading.Event | None = None,
         session.close()
         for signum, handler in previous.items():
             signal.signal(signum, handler)
-
-
-def add_click_options(command: Callable) -> Callable:
-    """Click decorator adding --mode/--connect/--listen/--zenoh-config/--lease-ms.
-
-    The command receives one `session_options: SessionOptions` argument instead of the five options.
-    Bad values exit with click's usage error (exit code 2) naming the option.
-    """
-    import functools
-
-    import click
-
-    @functools.wraps(command)
-    def wrapper(*args, mode, connect, listen, zenoh_config, lease_ms, **kwargs):
-        opts = SessionOptions(mode=mode, connect=list(connect), listen=list(listen),
-                              config_file=zenoh_config, lease_ms=lease_ms)
-        try:
-            opts.validate()
-        except BusError as exc:
-            raise click.UsageError(str(exc)) from None
-        return command(*args, session_options=opts, **kwargs)
-
-    decorators = [
-        click.option("--mode", type=click.Choice(MODES), default="peer", show_default=True,
-                     help="Zenoh mode of this process."),
-        click.option("--connect", "-e", multiple=True, metavar="ENDPOINT",
-                     help="Endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)."),
-        click.option("--listen", "-l", multiple=True, metavar="ENDPOINT",
-                     help="Endpoint to listen on, e.g. tcp/127.0.0.1:0 (repeatable; default none, router: tcp/127.0.0.1:7447)."),
-        click.option("--zenoh-config", type=click.Path(exists=True, dir_okay=False), default=None,
-                     help="Zenoh JSON5 config file used as the base; the options above override it."),
-        click.option("--lease-ms", type=click.IntRange(100, 600_000), default=DEFAULT_LEASE_MS, show_default=True,
-                     help="Zenoh link lease: a hung peer is dropped after this long."),
-    ]
-    for decorator in reversed(decorators):
-        wrapper = decorator(wrapper)
-    return wrapper
 
 
 def _config_value(config: zenoh.Config, key: str) -> object:

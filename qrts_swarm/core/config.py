@@ -22,6 +22,12 @@ class ConfigError(ValueError):
     """A config value is outside what is accepted; the message names the field and the fix."""
 
 
+def flag(default: Any, help: str, choices: tuple[str, ...] = ()) -> Any:
+    """A field that `qrts-swarm run` and `world` also take as a flag, --name-with-dashes: its help text
+    and accepted values are written here, its default is the field's (cli/options.py makes the flags)."""
+    return field(default=default, metadata={"flag": help, "choices": choices})
+
+
 @dataclass(frozen=True)
 class RobotConfig:
     """GRITSBot-X unicycles in the Robotarium arena (rps constants)."""
@@ -85,10 +91,10 @@ class LearningConfig:
 
     alpha: float = 0.2  # learning rate
     gamma: float = 0.8  # discount
-    epsilon: float = 0.8  # probability of a random action while training
+    epsilon: float = flag(0.8, "Exploration while training: the probability of a random action.")
     eval_epsilon: float = 0.0  # while evaluating
-    beta: float = 0.1  # independence factor of eq. 2 (1 = independent agents)
-    step_delay: int = 1  # D: hold an action D iterations after each Q-learning step
+    beta: float = flag(0.1, "Q-RTS independence factor of eq. 2 (1 = independent agents).")
+    step_delay: int = flag(1, "D: hold each action D iterations after a Q-learning step.")
     far_away_search: bool = True  # no sensor sees the track -> random action != previous
 
 
@@ -116,24 +122,24 @@ class AvoidanceConfig:
 class Config:
     """One run: the swarm, the protocol (episodes of `iterations` ticks) and every section above."""
 
-    agents: int = 4
-    iterations: int = 5000  # per episode ("simulation" in the paper)
-    episodes: int = 200  # 200 x 5000 = 1M iterations
-    track: str = "ellipse"  # a preset name or a path to a JSON track
-    seed: int = 0
-    aggregation: str = "coordinator"  # coordinator | p2p | independent
-    comm_range: float = 0.0  # m, p2p only: take rows only from peers this close (0 = any distance)
-    clock: str = "lockstep"  # lockstep | realtime
+    AGGREGATIONS = ("coordinator", "p2p", "independent")
+    CLOCKS = ("lockstep", "realtime")
+    RESETS = ("arena", "track")
+
+    agents: int = flag(4, "Number of agents.")
+    iterations: int = flag(5000, 'Iterations per episode (a "simulation" in the paper).')
+    episodes: int = flag(200, "Episodes, each from random poses.")  # 200 x 5000 = 1M iterations
+    track: str = flag("ellipse", "Track preset or a JSON track file.")
+    seed: int = flag(0, "Seed of every random stream.")
+    aggregation: str = flag("coordinator", "How the swarm table is built.", AGGREGATIONS)
+    comm_range: float = flag(0.0, "p2p: take rows only from peers this close, metres (0 = any).")
+    clock: str = flag("lockstep", "lockstep (deterministic) or realtime (30 Hz).", CLOCKS)
     reset: str = "arena"  # where robots start an episode: arena (anywhere) | track (inside it)
     robot: RobotConfig = field(default_factory=RobotConfig)
     sensors: SensorConfig = field(default_factory=SensorConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     learning: LearningConfig = field(default_factory=LearningConfig)
     avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
-
-    AGGREGATIONS = ("coordinator", "p2p", "independent")
-    CLOCKS = ("lockstep", "realtime")
-    RESETS = ("arena", "track")
 
     def replace(self, **changes: Any) -> "Config":
         return dataclasses.replace(self, **changes)

@@ -49,6 +49,7 @@ RESULTS_SCHEMA = "qrts-swarm/experiments/1"
 EVALUATION_SEED_OFFSET = 1  # evaluation episodes start from poses the training never saw
 CURVE_POINTS = 500  # points kept of each smoothed MCR curve: a 1M curve at k >= 15,000 loses nothing
 TRAJECTORY_POINTS = 400  # poses kept of each robot's Fig. 10 trajectory
+JOBS = 2  # worker processes unless told: one per core of the 2-core machines the documented runs use
 # Cost model for ordering runs and estimating wall time: seconds per tick = base + per agent.
 # Least squares over the runs of the full paper run on this 2-core machine (two workers,
 # docs/results.json, 0.2.0): median 10,730 ticks/s (1 agent), 7,300 (4), 4,140 (8); predicts 17.2 of 17.6 min.
@@ -302,7 +303,7 @@ def _dynamic(spec: RunSpec, cfg: Config, q_local: np.ndarray, done: int) -> dict
 
 # ---- the runner ------------------------------------------------------------------------------
 
-def run_experiments(names: list[str], out: Path, *, quick: bool = False, seed: int = 0, jobs: int = 2,
+def run_experiments(names: list[str], out: Path, *, quick: bool = False, seed: int = 0, jobs: int = JOBS,
                     progress: bool = True, command: str = "") -> dict[str, Any]:
     """Run the experiments `names` (or "paper" = all), write their PNGs and results.json into `out`."""
     from qrts_swarm.ops.analysis import figures

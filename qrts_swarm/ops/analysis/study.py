@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from qrts_swarm.engine import rundir
-from qrts_swarm.ops.analysis.experiments import PAPER, RunSpec, _run_pool, estimate_wall_s, finished_run
+from qrts_swarm.ops.analysis.experiments import JOBS, PAPER, RunSpec, _run_pool, estimate_wall_s, finished_run
 
 STUDY_SCHEMA = "qrts-swarm/study/1"
 REPRODUCTION_ARM = "figures"
@@ -105,7 +105,7 @@ def plan(protocol: StudyProtocol) -> list[RunSpec]:
     return sorted(runs, key=lambda s: -s.estimated_s())
 
 
-def run_study(out: Path, *, quick: bool = False, jobs: int = 2, progress: bool = True,
+def run_study(out: Path, *, quick: bool = False, jobs: int = JOBS, progress: bool = True,
               command: str = "") -> dict[str, Any]:
     """Run (or resume) the grid into <out>/runs/, then write <out>/results.json and the figures."""
     from qrts_swarm.ops.analysis import figures

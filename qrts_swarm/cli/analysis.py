@@ -1,0 +1,151 @@
+"""The offline analysis (ops/analysis/): `experiment` (the paper's experiments, the study, the results
+page) and `render` (pictures of a run)."""
+
+from __future__ import annotations
+
+import json
+import shlex
+from pathlib import Path
+from typing import Any
+
+import click
+
+from qrts_swarm.cli.common import fail, read_json
+from qrts_swarm.core.tracks import TrackError
+from qrts_swarm.ops.analysis import experiments as ops
+from qrts_swarm.ops.analysis import study
+
+
+@click.group()
+def experiment() -> None:
+    """The paper's experiments (Figs. 6-10, Table 2): figures and results.json."""
+
+
+def _jobs_option(f):
+    return click.option("--jobs", type=int, default=ops.JOBS, show_default=True,
+                        help="Worker processes (one core each).")(f)
+
+
+def _checked_out(out: str, jobs: int, seed: int = 0) -> Path:
+    """The output folder, once --jobs, --seed and --out are known to be usable (else one line, exit 2)."""
+    if jobs < 1:
+        fail(f"--jobs {jobs}: use at least 1 worker")
+    if seed < 0:
+        fail(f"--seed {seed}: use a non-negative integer")
+    out_dir = Path(out)
+    if out_dir.exists() and not out_dir.is_dir():
+        fail(f"--out {out_dir}: is a file; pass a folder")
+    return out_dir
+
+
+def _print_results(results: dict[str, Any], keys: tuple[str, ...], out_dir: Path) -> None:
+    for key in keys:
+        if key in results:
+            click.echo(f"{key:>22}: {json.dumps(results[key])}")
+    click.echo(f"{'wall_s':>22}: {results['wall_s']}")
+    click.echo(f"{'results':>22}: {out_dir / 'results.json'}")
+
+
+def _experiment_command(name: str, summary: str) -> None:
+    @experiment.command(name, help=f"{summary}.", short_help=summary)
+    @click.option("--quick", is_flag=True, help="Smoke-test sizes (under 2 minutes on 2 cores), same pipeline.")
+    @click.option("--out", type=click.Path(file_okay=False), default=None,
+                  help="Output folder for the PNGs, results.json and runs/ (one file per finished run: the same "
+                       "command again resumes) [default: runs/experiments/NAME].")
+    @click.option("--seed", type=int, default=0, show_default=True, help="Seed of every run.")
+    @_jobs_option
+    @click.option("--dry-run", is_flag=True, help="Print the runs and the estimated wall time; run nothing.")
+    @click.option("--quiet", is_flag=True, help="No progress bar.")
+    def command(quick, out, seed, jobs, dry_run, quiet) -> None:
+        out_dir = _checked_out(out or f"runs/experiments/{name}", jobs, seed)
+        runs = ops.plan([name], ops.QUICK if quick else ops.FULL, seed)
+        if dry_run:
+            for spec in runs:
+                click.echo(f"{spec.name:>14}: {spec.agents} agent(s), D = {spec.step_delay}, {spec.track}, "
+                           f"{spec.ticks():,} ticks, ~{spec.estimated_s():,.0f} s")
+            click.echo(f"{'total':>14}: {sum(s.ticks() for s in runs):,} ticks, "
+                       f"~{ops.estimate_wall_s(runs, jobs) / 60:,.1f} min with {jobs} worker(s)")
+            return
+        command = " ".join(["qrts-swarm experiment", name, *(["--quick"] if quick else []), "--out",
+                            shlex.quote(str(out_dir)), "--seed", str(seed), "--jobs", str(jobs)])
+        results = ops.run_experiments([name], out_dir, quick=quick, seed=seed, jobs=jobs, progress=not quiet,
+                                      command=command)
+        _print_results(results, ("srp_final", "convergence_iteration", "full_run_estimate"), out_dir)
+
+
+for _name, _exp in ops.EXPERIMENTS.items():
+    _experiment_command(_name, f"{_exp.paper}: {_exp.summary}")
+_experiment_command(ops.ALL, "Every experiment above, in parallel workers, largest run first")
+
+
+@experiment.command("study", short_help="The reproduction study: both readings, sharing, certificates, over seeds")
+@click.option("--quick", is_flag=True, help="CI sizes (under 3 minutes on 2 cores), same pipeline.")
+@click.option("--out", type=click.Path(file_okay=False), default="runs/study", show_default=True,
+              help="Output folder: results.json, the PNGs and runs/ (the same command again resumes).")
+@_jobs_option
+@click.option("--dry-run", is_flag=True, help="Print the grid and the estimated wall time; run nothing.")
+@click.option("--quiet", is_flag=True, help="No progress bars: one line per finished run.")
+def experiment_study(quick, out, jobs, dry_run, quiet) -> None:
+    """The reproduction study (docs/results.md): the arms of ops/analysis/study.py at 1, 4 and 8 agents over seeds."""
+    out_dir = _checked_out(out, jobs)
+    protocol = study.QUICK if quick else study.FULL
+    if dry_run:
+        runs = study.plan(protocol)
+        for name, arm in study.ARMS.items():
+            click.echo(f"{name:>20}: agents {', '.join(map(str, arm.agents))}; {arm.summary}")
+        click.echo(f"{'grid':>20}: {len(runs)} runs ({len(protocol.seeds)} seeds), "
+                   f"{sum(s.ticks() for s in runs):,} ticks, ~{study.estimate_study_wall_s(protocol, jobs) / 60:,.1f} "
+                   f"min with {jobs} worker(s)")
+        return
+    command = " ".join(["qrts-swarm experiment study", *(["--quick"] if quick else []), "--out",
+                        shlex.quote(str(out_dir)), "--jobs", str(jobs)])
+    results = study.run_study(out_dir, quick=quick, jobs=jobs, progress=not quiet, command=command)
+    _print_results(results, ("reproduction_arm", "srp_final", "convergence_iteration", "sharing_speedup"), out_dir)
+
+
+def _load_results(results_file: str) -> dict[str, Any]:
+    """A results.json of `qrts-swarm experiment`, or one line naming what is wrong with the file."""
+    results = read_json(results_file, "--results")
+    if not isinstance(results, dict) or results.get("schema") != ops.RESULTS_SCHEMA:
+        fail(f"--results {results_file}: not a results.json of `qrts-swarm experiment` (schema {ops.RESULTS_SCHEMA})")
+    return results
+
+
+@experiment.command("report")
+@click.option("--results", "results_file", type=click.Path(dir_okay=False), required=True,
+              help="results.json of an `experiment` run.")
+@click.option("--out", type=click.Path(dir_okay=False), default="docs/results.md", show_default=True,
+              help="Markdown page to write; its figures go to figures/ beside it.")
+def experiment_report(results_file, out) -> None:
+    """Write the results page (and redraw its figures) from a results.json."""
+    from qrts_swarm.ops.analysis.report import write_report
+
+    click.echo(f"wrote {write_report(_load_results(results_file), Path(out))}")
+
+
+@click.command()
+@click.option("--run", "run_dir", type=click.Path(file_okay=False), required=True, help="Run directory.")
+@click.option("--out", type=click.Path(dir_okay=False), required=True,
+              help="PNG of the arena, track and every robot's trajectory; the MCR and SRP plots go beside "
+                   "it as NAME_mcr.png and NAME_srp.png.")
+@click.option("--gif", type=click.Path(dir_okay=False), default=None, help="Also an animated GIF of the last episode.")
+@click.option("--results", "results_file", type=click.Path(dir_okay=False), default=None,
+              help="results.json of an `experiment`: also draw its figures beside --out.")
+def render(run_dir, out, gif, results_file) -> None:
+    """Pictures of a run: trajectories (PNG, GIF), MCR and SRP."""
+    from qrts_swarm.ops.analysis.figures import RenderError, render_run
+
+    results = _load_results(results_file) if results_file else None
+    out_path = Path(out)
+    if out_path.suffix.lower() != ".png":
+        fail(f"--out {out}: name a .png file")
+    if gif and Path(gif).suffix.lower() != ".gif":
+        fail(f"--gif {gif}: name a .gif file")
+    try:
+        written = render_run(Path(run_dir), out_path, gif=Path(gif) if gif else None,
+                             mcr_out=out_path.with_name(f"{out_path.stem}_mcr.png"),
+                             srp_out=out_path.with_name(f"{out_path.stem}_srp.png"), results=results)
+    except (RenderError, TrackError) as exc:
+        fail(str(exc))
+    for path in written:
+        click.echo(f"wrote {path}")
