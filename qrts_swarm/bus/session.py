@@ -209,7 +209,7 @@ def _first_line(exc: BaseException) -> str:
 def _explain_open_error(opts: SessionOptions, exc: zenoh.ZError) -> str:
     text = str(exc)
     if "Address already in use" in text or "listener bound to" in text:
-        bad = next((ep for ep in opts.listen if ep in text), ", ".join(opts.listen) or "tcp/127.0.0.1:7447")
+        bad = next((ep for ep in opts.listen if ep in text), ", ".join(opts.listen) or loopback_endpoint(DEFAULT_ROUTER_PORT))
         return f"--listen {bad}: cannot listen there (port in use?); pick a free port or stop the process using it"
     if "Unable to connect" in text:
         return (f"--connect {', '.join(opts.connect) or '(from --zenoh-config)'}: nothing answers (mode={opts.mode} needs a reachable "

@@ -24,7 +24,7 @@ from typing import Any
 from qrts_swarm.bus import Bus, BusError, Inbox, Membership, SessionOptions, keys
 
 REQUEST_TIMEOUT_S = 5.0
-RESEND_EVERY_S = 0.5
+RESEND_EVERY_S = 0.5  # a ctl or fault directive is sent again this often until it is answered
 
 
 class OpsError(RuntimeError):

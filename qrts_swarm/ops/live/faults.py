@@ -35,11 +35,10 @@ from typing import Any
 import numpy as np
 
 from qrts_swarm.bus import Inbox, keys
-from qrts_swarm.ops.live.control import Control, OpsError, new_request_id
+from qrts_swarm.ops.live.control import RESEND_EVERY_S, Control, OpsError, new_request_id
 from qrts_swarm.ops.live.monitor import Monitor
 
 REPLY_TIMEOUT_S = 3.0
-RESEND_EVERY_S = 0.5
 SETTLE_S = 3.0
 RECOVERY_WINDOW_S = 0.5
 CHAOS_KINDS = ("drop", "delay", "partition", "stop", "kill")
