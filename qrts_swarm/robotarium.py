@@ -1,7 +1,7 @@
 """The Robotarium (rps) import surface: barrier certificates, controllers and transformations.
 
 Same names, arguments, defaults and (2, N) / (3, N) shapes as rps, vectorised and solved with
-OSQP (a solver per robot count, warm-started; ~20x faster than rps at 20 robots). An rps script
+OSQP (a solver per robot count, warm-started; docs/performance.md compares it with rps). An rps script
 switches by changing its imports:
 
     # from rps.utilities.barrier_certificates import *

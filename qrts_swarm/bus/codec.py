@@ -158,7 +158,7 @@ SCHEMAS: dict[str, Schema] = {
     }, id_field="request_id"),
 }
 KINDS = tuple(SCHEMAS)
-# (min, max) of each integer wire dtype (np.iinfo is rebuilt on every call: ~2 us each)
+# (min, max) of each integer wire dtype, once: np.iinfo builds a new object on every call, and decode checks every array
 _INT_LIMITS = {spec.dtype: (int(np.iinfo(spec.dtype).min), int(np.iinfo(spec.dtype).max))
                for schema in SCHEMAS.values() for spec in schema.fields.values()
                if spec.type == "array" and np.dtype(spec.dtype).kind == "i"}

@@ -143,7 +143,7 @@ def build_config(opts: SessionOptions) -> zenoh.Config:
     multicast = _config_value(config, "scouting/multicast/enabled")
     if not connect and not multicast and _config_value(config, "scouting/delay") is None:
         # Nothing to wait for: open would sleep scouting/delay (500 ms). With --connect the delay is kept:
-        # open then returns once the endpoint is connected (~3 ms), so the first put is not lost.
+        # open then returns as soon as the endpoint is connected, so the first put is not lost.
         config.insert_json5("scouting/delay", "0")
     if opts.mode == "peer" and connect and _config_value(config, "connect/exit_on_failure") is None:
         # A peer's --connect is its way into the run (the local router): unreachable is an error, not a

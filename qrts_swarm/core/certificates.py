@@ -18,9 +18,8 @@ Every certificate is the quadratic program (DESIGN.md §2)
 
 How it is solved (and why it is fast):
 - every row, its bound, the check of u_hat against all of them and the QP's linear term are built by
-  one compiled loop over robots and pairs (`_assemble_rows`, numba), in rps's row order: the 76
-  rows of an 8-robot tick take ~2 us, where assembling them from numpy arrays took ~80 us of
-  Python calls (the tick's OSQP update and solve take ~55 us);
+  one compiled loop over robots and pairs (`_assemble_rows`, numba), in rps's row order: from
+  numpy arrays, the many small calls cost more than the tick's OSQP update and solve;
 - the sparsity pattern is fixed per robot count (every pair always present), so one OSQP solver
   per robot count is set up once and afterwards only updated (Ax, q, l, u) and warm-started;
 - if u_hat already satisfies every row it IS the optimum (the objective is zero there), so it is
@@ -58,8 +57,8 @@ from qrts_swarm.core.controllers import create_si_to_uni_mapping, create_uni_to_
 
 ARENA = np.array([-1.6, 1.6, -1.0, 1.0])  # x_min, x_max, y_min, y_max (m), rps's boundary_points
 
-# ADMM to 1e-5, then polishing (an exact solve on the detected active set): measured violation
-# <= ~1e-8 (normalised rows), the same optimum as eps 1e-9, and 25% faster than eps 1e-7.
+# ADMM to 1e-5, then polishing (an exact solve on the detected active set): the same optimum as
+# eps 1e-9 (violation <= ~1e-8 on normalised rows) without the ADMM iterations a tighter eps costs.
 OSQP_SETTINGS = dict(eps_abs=1e-5, eps_rel=1e-5, polishing=True, warm_starting=True, verbose=False,
                      max_iter=20000)
 # If polishing fails, the ADMM iterations continue (warm) to this tolerance instead.
@@ -211,7 +210,8 @@ def _csc_pattern(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> 
 class _Solver:
     """One OSQP solver, set up through osqp.OSQP. The per-tick update and solve call its extension
     object directly: the same C calls, in the same order, as OSQP.update / OSQP.solve, without their
-    ~40 us of Python per tick (an importlib lookup per update, a namespace of every info field per solve)."""
+    Python (an importlib lookup per update, a namespace of every info field per solve), which a small QP
+    solved every tick notices."""
 
     def __init__(self, hessian: sp.csc_matrix, q, matrix: sp.csc_matrix, lower, upper):
         self.osqp = osqp.OSQP()

@@ -5,8 +5,8 @@ Each robot casts `len(angles_deg)` rays from its centre, at the given angles to 
 the track. A reading is the distance to the nearest border crossing along the ray, whether the
 robot is inside the track or not; no crossing within max_range reads inf.
 
-The cast is a compiled loop (numba): for 8 robots it visits 4 rays x 128 segments (the ellipse) per robot in
-~7 us, where the same arithmetic as (N, 4, S) numpy arrays took ~40 us of a ~400 us training tick.
+The cast is a compiled loop (numba) over robots, rays and the track's segments: each step is a few
+flops, which as (N, 4, S) numpy arrays cost more in array set-up than in arithmetic (docs/performance.md).
 Only the world imports this module (agents read their Table 1 states from core.state).
 """
 

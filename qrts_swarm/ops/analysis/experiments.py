@@ -50,9 +50,8 @@ EVALUATION_SEED_OFFSET = 1  # evaluation episodes start from poses the training 
 CURVE_POINTS = 500  # points kept of each smoothed MCR curve: a 1M curve at k >= 15,000 loses nothing
 TRAJECTORY_POINTS = 400  # poses kept of each robot's Fig. 10 trajectory
 JOBS = 2  # worker processes unless told: one per core of the 2-core machines the documented runs use
-# Cost model for ordering runs and estimating wall time: seconds per tick = base + per agent.
-# Least squares over the runs of the full paper run on this 2-core machine (two workers,
-# docs/results.json, 0.2.0): median 10,730 ticks/s (1 agent), 7,300 (4), 4,140 (8); predicts 17.2 of 17.6 min.
+# Cost model for ordering runs and estimating wall time: seconds per tick = base + per agent, a
+# least-squares fit to the ticks/s of the full paper run's configurations (docs/results.md, two workers).
 SECONDS_PER_TICK = (8.1e-5, 1.6e-5)
 
 # The paper's figures, to print beside ours (Table 2; §3.3; §3.4).
@@ -211,8 +210,8 @@ def _report(name: str, tick: int) -> None:
 
 def execute(spec: RunSpec) -> dict[str, Any]:
     """Train `spec`, evaluate it if asked, and return its small summary (no (T, A) arrays)."""
-    from qrts_swarm.engine.train import train  # here, not at the top: the CLI imports this module for
-    # its experiment list in every node process, and the world behind train() loads osqp and scipy (~20 MB)
+    from qrts_swarm.engine.train import train  # here, not at the top: planning (--dry-run, --help) and the
+    # report need not load the world behind train() (osqp, scipy, numba)
 
     cfg = spec.config()
     trained = train(cfg, on_progress=lambda tick, _: _report(spec.name, tick))

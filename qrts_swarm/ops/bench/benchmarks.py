@@ -245,7 +245,7 @@ TICK_PHASES = {
 @benchmark("tick_breakdown")
 def bench_tick_breakdown(quick: bool) -> dict:
     """Where one in-process 8-agent tick's time goes: the wall time of each phase, timed around every
-    call train() makes (perf_counter_ns, ~0.2 us per call, included); us per tick."""
+    call train() makes (perf_counter_ns; the timer's own cost is inside each phase); us per tick."""
     import importlib
 
     from qrts_swarm.engine.train import train
