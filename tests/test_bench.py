@@ -30,7 +30,7 @@ def test_bench_certificate_json():
 
 
 def test_registered_benchmark_is_reported(monkeypatch):
-    # how the distributed-bus benchmark plugs in: register a function, it appears in the report
+    # how a benchmark plugs in: register a function, it appears in the report
     monkeypatch.setitem(bench.REGISTRY, "fake", lambda quick: {"description": "d", "cases": [{"quick": quick}]})
     report = bench.run_benchmarks(quick=True, only=["fake"])
     assert report["benchmarks"]["fake"]["cases"] == [{"quick": True}]

@@ -274,7 +274,7 @@ def test_feasible_nominal_input_is_returned_exactly_without_a_solve():
 
 def squeezed_row(n=5, spacing=0.29):
     """n robots on a line, `spacing` m apart, all facing +y: interior ones cannot satisfy both
-    neighbours' robust rows with |phi| <= 12.5 (DESIGN.md §2)."""
+    neighbours' robust rows with |phi| <= 12.5 (docs/design.md, "Barrier certificates")."""
     return np.vstack((spacing * (np.arange(n) - (n - 1) / 2), np.zeros(n), np.full(n, np.pi / 2)))
 
 

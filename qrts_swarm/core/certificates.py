@@ -8,7 +8,7 @@ switching its imports (see qrts_swarm.robotarium):
     uni_barrier_cert = create_unicycle_differential_drive_barrier_certificate_with_boundary()
     dxu = uni_barrier_cert(dxu, x)                          # (2, N) [v; w], (3, N) poses -> (2, N)
 
-Every certificate is the quadratic program (DESIGN.md §2)
+Every certificate is the quadratic program (docs/design.md, "Barrier certificates")
 
     min  sum_k (u_k - u_hat_k)^T W (u_k - u_hat_k)       u_k: robot k's 2 decision variables
     s.t. one collision row per pair i < j (and per robot-obstacle point): a . u <= b,
@@ -27,7 +27,7 @@ How it is solved (and why it is fast):
 - collision rows are divided by their norm (same feasible set), so the solver tolerance and the
   slack are in units of the decision variable (m/s, or rad/s of a wheel);
 - when the QP is infeasible (the robust certificate with disturbance 5 can be: a row of robots
-  ~0.29 m apart, DESIGN.md §2), it is solved again with a slack s >= 0 on every collision row and a
+  ~0.29 m apart, docs/design.md), it is solved again with a slack s >= 0 on every collision row and a
   heavy penalty on s^2 (always feasible); only if that fails too are zero velocities returned.
 Nothing raises during a run; each callable counts outcomes in `.stats` (a CertificateStats).
 

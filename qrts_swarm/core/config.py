@@ -4,7 +4,7 @@
     cfg = Config(agents=8, learning=LearningConfig(step_delay=0))
     cfg = Config.from_dict(json.load(open("run.json"))["config"])
 
-Sections: `robot` (GRITSBot-X and arena, DESIGN.md §2), `sensors` (the 4 ultrasonic rays, Table 1),
+Sections: `robot` (GRITSBot-X and arena, docs/design.md "The robots and the arena"), `sensors` (the 4 ultrasonic rays, Table 1),
 `reward` (the 13 pose cases of Fig. 2/3), `learning` (eqs. 1-3, epsilon, step delay),
 `avoidance` (Algorithm 1 and the robust barrier certificate). `Config.validate()` raises
 `ConfigError` with one line naming the field and what is accepted.

@@ -27,7 +27,7 @@ def new_run_id() -> str:
 
 def summarize(result: TrainResult, *, run_id: str, engine: str, members: list[dict[str, Any]],
               faults: list[dict[str, Any]] | None = None, bus: dict[str, Any] | None = None) -> dict[str, Any]:
-    """summary.json (DESIGN.md §4) of a finished or interrupted run."""
+    """summary.json (docs/design.md, "The run directory") of a finished or interrupted run."""
     cfg = result.config
     curve = mcr(result.rewards) if result.ticks else np.zeros(0)
     window = rundir.smoothing_window(cfg.agents, result.ticks)

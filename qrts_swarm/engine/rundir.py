@@ -1,4 +1,4 @@
-"""The run directory (DESIGN.md §4), written atomically, and the checkpoint format.
+"""The run directory (docs/design.md, "The run directory"), written atomically, and the checkpoint format.
 
     run.json        at start: run id, engine, the endpoint to connect to, the config
     summary.json    at the end: the figures of the run (SUMMARY_SCHEMA)

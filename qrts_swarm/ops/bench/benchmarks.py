@@ -8,12 +8,11 @@ ours and theirs run interleaved (ours, theirs, ours, theirs, ...) so machine noi
 and `ratio` = theirs median / ours median (> 1: ours is faster).
 
 Adding a benchmark: decorate `def bench_x(quick: bool) -> dict` with @benchmark("x"). The result
-holds "cases", a list of dicts, each with the figures as {"median", "min", "max"} dicts. The
-distributed lockstep ("bus": ticks/s, bytes per tick, process memory) registers here, from the
-module that builds the distributed nodes.
-The distributed benchmarks (bus_lockstep, bus_bytes, bus_memory) run `qrts-swarm run --engine bus`
-in a subprocess and read its summary.json (ticks/s from the world's own clock, which starts at the
-first tick, so process start-up is excluded) and the processes' VmHWM from /proc.
+holds "cases", a list of dicts, each with the figures as {"median", "min", "max"} dicts. Every
+benchmark is in this module, the distributed ones too: bus_lockstep, bus_bytes and bus_memory run
+`qrts-swarm run --engine bus` in a subprocess and read its summary.json (ticks/s from the world's
+own clock, which starts at the first tick, so process start-up is excluded) and the processes'
+VmHWM from /proc.
 """
 
 from __future__ import annotations
@@ -157,8 +156,9 @@ def bench_world_step(quick: bool) -> dict:
             "cases": cases}
 
 
-# 0.35 m: every pair of neighbours and the boundary interact, and the QP stays feasible (at 0.3 m
-# the robust certificate is infeasible for 20+ robots, DESIGN.md §2, and the slack QP is timed instead)
+# 0.35 m: every pair of neighbours and the boundary interact, and the QP stays feasible (at 0.3 m the
+# robust certificate is infeasible for 20+ robots, docs/design.md "Barrier certificates", and the
+# slack QP would be timed instead)
 GRID_SPACING = 0.35
 
 
