@@ -9,7 +9,7 @@
         report = faults.chaos(duration_s=20, seed=1)
 
 A directive is one `fault` message on `fault/req`; every node applies it to its own `Bus`
-(`set_fault` / `clear_faults`, see nodes.common.apply_fault) and replies on `fault/reply/<request_id>`
+(`set_fault` / `clear_faults`, see nodes.fault_directives.apply_fault) and replies on `fault/reply/<request_id>`
 with its active faults; `inject` returns those replies once every live node answered (re-sending
 the same directive, which is idempotent, until then or the timeout). A directive applies to the
 nodes live when it is sent: a node started later starts without faults (send it again). kill / stop / cont are
