@@ -4,7 +4,7 @@
     python scripts/behaviour_hashes.py --check before.json        # run again and compare (exit 1 on a change)
 
 The set: the in-process engine (coordinator, p2p, p2p with a 0.5 m range, independent; step delay 0
-and 1) and the bus engine as separate processes (coordinator and p2p, step delay 0 and 1); each
+and 1) and the bus engine as separate processes (the same four, step delay 0 and 1); each
 gives q_swarm_sha256 and every agent's table hash. Hashes depend on numpy's and numba's builds:
 compare on one machine.
 """
@@ -24,7 +24,8 @@ from qrts_swarm.engine.train import train
 
 INPROCESS = [(aggregation, comm_range, delay) for aggregation, comm_range in
              (("coordinator", 0.0), ("p2p", 0.0), ("p2p", 0.5), ("independent", 0.0)) for delay in (0, 1)]
-BUS = [(aggregation, delay) for aggregation in ("coordinator", "p2p") for delay in (0, 1)]
+BUS = [(aggregation, comm_range, delay) for aggregation, comm_range in
+       (("coordinator", 0.0), ("p2p", 0.0), ("p2p", 0.5), ("independent", 0.0)) for delay in (0, 1)]
 
 
 def record() -> dict[str, dict]:
@@ -36,14 +37,15 @@ def record() -> dict[str, dict]:
         hashes[f"inprocess_{aggregation}_r{comm_range}_d{delay}"] = {
             "q_swarm_sha256": rundir.q_swarm_sha256(result.q_swarm),
             "q_local_sha256": [rundir.q_swarm_sha256(q) for q in result.q_local]}
-    for aggregation, delay in BUS:
+    for aggregation, comm_range, delay in BUS:
         with tempfile.TemporaryDirectory() as tmp:
             subprocess.run([sys.executable, "-m", "qrts_swarm.cli.main", "run", "--engine", "bus", "--agents", "3",
                             "--episodes", "2", "--iterations", "300", "--aggregation", aggregation,
-                            "--step-delay", str(delay), "--seed", "11", "--out", tmp, "--quiet"],
+                            "--step-delay", str(delay), "--comm-range", str(comm_range), "--seed", "11", "--out", tmp,
+                            "--quiet"],
                            check=True, capture_output=True, timeout=300)
             summary = json.loads((Path(tmp) / "summary.json").read_text())
-        hashes[f"bus_{aggregation}_d{delay}"] = {k: summary[k] for k in ("q_swarm_sha256", "q_local_sha256")}
+        hashes[f"bus_{aggregation}_r{comm_range}_d{delay}"] = {k: summary[k] for k in ("q_swarm_sha256", "q_local_sha256")}
     return hashes
 
 

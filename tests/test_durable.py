@@ -110,14 +110,21 @@ def _world_state(n_robots: int = 3):
     return world, record
 
 
+def _robots(world, join_rng, robots, members, last_actions):
+    """The world node's robot state (nodes.world._Robots) as _save_snapshot reads it."""
+    import types
+    return types.SimpleNamespace(world=world, join_rng=join_rng, robots=robots, members=members,
+                                 last_actions=last_actions)
+
+
 def test_world_snapshot_round_trips_exactly_as_json(tmp_path):
     from qrts_swarm.nodes import world as world_node
     world, record = _world_state()
     join_rng = np.random.default_rng([0, 7])
     join_rng.random(5)
     robots = {"a0": 0, "a1": 1, "a2": 2}
-    world_node._save_snapshot(tmp_path, "run1", record, 0, 40, 0, 40, world, join_rng, robots, ["a0", "a1", "a2"],
-                              np.array([2, 0, 1]))
+    world_node._save_snapshot(tmp_path, "run1", record, 0, 40, 0, 40,
+                              _robots(world, join_rng, robots, ["a0", "a1", "a2"], np.array([2, 0, 1])))
     assert not list(tmp_path.rglob("*.pkl"))
     fresh = world_node._Record(100)
     state = world_node._load_snapshot(tmp_path, "run1", fresh)
@@ -135,8 +142,9 @@ def test_world_snapshot_round_trips_exactly_as_json(tmp_path):
 def test_a_corrupt_world_snapshot_is_one_warning_and_a_fresh_start(tmp_path, caplog, content):
     from qrts_swarm.nodes import world as world_node
     world, record = _world_state()
-    world_node._save_snapshot(tmp_path, "run1", record, 0, 40, 0, 40, world, np.random.default_rng(1),
-                              {"a0": 0, "a1": 1, "a2": 2}, ["a0", "a1", "a2"], np.array([2, 0, 1]))
+    world_node._save_snapshot(tmp_path, "run1", record, 0, 40, 0, 40,
+                              _robots(world, np.random.default_rng(1), {"a0": 0, "a1": 1, "a2": 2}, ["a0", "a1", "a2"],
+                                      np.array([2, 0, 1])))
     snapshot = world_node.snapshot_dir(tmp_path) / world_node.SNAPSHOT_FILE
     good = snapshot.read_bytes()
     damaged = good.replace(b'"poses": [[', b'"poses": [["x", ') if content == "wrong-typed poses" else content

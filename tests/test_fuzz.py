@@ -36,7 +36,7 @@ import zenoh
 from qrts_swarm.bus import keys
 from qrts_swarm.bus.codec import (MAX_PAYLOAD_BYTES, TICK_AHEAD, TICK_BEHIND, Rejected, decode, encode)
 from qrts_swarm.core.config import Config
-from qrts_swarm.nodes.common import run_q_bound
+from qrts_swarm.nodes.run_config import run_q_bound
 
 pytestmark = pytest.mark.timeout(240)
 AGENTS = ("a0", "a1")

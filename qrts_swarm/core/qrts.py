@@ -5,12 +5,20 @@ table Q_sw is (S, 3) when all agents share it, or (A, S, 3) when each agent keep
 (p2p, or `independent`, where the caller passes q_local itself so that Q' = Q_i).
 
     swarm_table = swarm_aggregate(q_local)                     # eq. 3
+    refresh_swarm_rows(swarm_table, q_local, rows)             # eq. 3 again on the rows that changed
     qrts_update(q_local, swarm_table, s, a, r, s_next, alpha, gamma, beta)   # eq. 2, in place
+    tables = MemberTables(); tables.set_rows("a3", rows, values); tables.refresh()   # eq. 3 over members' rows
 """
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
+
+from qrts_swarm.core.state import N_ACTIONS, N_STATES
+
+MEMBER_CAPACITY = 8  # arrays over a growing set of members start this wide and double when full
 
 
 def _bellman(q_sa: np.ndarray, q_next: np.ndarray, r: np.ndarray, alpha: float, gamma: float) -> np.ndarray:
@@ -74,3 +82,63 @@ def swarm_aggregate(q_tables: np.ndarray) -> np.ndarray:
     """
     high, low = np.maximum.reduce(q_tables, axis=0), np.minimum.reduce(q_tables, axis=0)
     return np.where(np.abs(high) >= np.abs(low), high, low)
+
+
+def refresh_swarm_rows(view: np.ndarray, tables: np.ndarray, rows: np.ndarray) -> None:
+    """Eq. 3 again on the rows that changed, in place: view (S, 3)[rows] <- swarm_aggregate(tables (A, S, 3)[:, rows])."""
+    view[rows] = swarm_aggregate(tables.take(rows, axis=1))
+
+
+class MemberTables:
+    """Every member's latest Q table and the swarm table over them, eq. 3 recomputed on the rows that change.
+
+    The same rule as the in-process engine (refresh_swarm_rows), over the rows members sent
+    (coordinator, p2p agents) instead of tables in memory. A member joins with a zero table unless one is
+    given: a zero table never changes eq. 3's result, so joining alone does not move Q_sw.
+    """
+
+    def __init__(self, capacity: int = MEMBER_CAPACITY):
+        self.ids: list[str] = []
+        self.index: dict[str, int] = {}
+        self.tables = np.zeros((capacity, N_STATES, N_ACTIONS))
+        self.view = np.zeros((N_STATES, N_ACTIONS))
+        self._dirty = np.zeros(N_STATES, dtype=bool)
+        self.lock = threading.Lock()  # queries read view/tables from Zenoh's thread
+
+    def add(self, member: str, table: np.ndarray | None = None) -> int:
+        if member in self.index:
+            return self.index[member]
+        n = len(self.ids)
+        if n == self.tables.shape[0]:
+            self.tables = np.concatenate([self.tables, np.zeros_like(self.tables)])
+        self.ids.append(member)
+        self.index[member] = n
+        if table is not None:
+            self.tables[n] = table
+            self.view[:] = swarm_aggregate(self.tables[:n + 1])  # a whole table joined: every row may move
+        return n
+
+    def set_rows(self, member: str, states: np.ndarray, values: np.ndarray) -> None:
+        if states.size:
+            self.tables[self.add(member), states] = values
+            self._dirty[states] = True
+
+    def set_table(self, member: str, table: np.ndarray) -> None:
+        """Replace a member's whole table (a re-sync or a rebuild); every row is recomputed at the next refresh."""
+        self.tables[self.add(member)] = table
+        self._dirty[:] = True
+
+    def refresh(self) -> np.ndarray:
+        """Recompute the rows set since the last refresh; return them (sorted)."""
+        rows = np.flatnonzero(self._dirty)
+        if rows.size:
+            self._dirty[rows] = False
+            refresh_swarm_rows(self.view, self.members(), rows)
+        return rows
+
+    def table_of(self, member: str) -> np.ndarray | None:
+        i = self.index.get(member)
+        return None if i is None else self.tables[i]
+
+    def members(self) -> np.ndarray:
+        return self.tables[:len(self.ids)]

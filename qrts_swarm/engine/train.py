@@ -23,7 +23,7 @@ import numpy as np
 
 from qrts_swarm.core.config import Config
 from qrts_swarm.core.learner import Learners
-from qrts_swarm.core.qrts import swarm_aggregate
+from qrts_swarm.core.qrts import refresh_swarm_rows, swarm_aggregate
 from qrts_swarm.core.state import N_ACTIONS, N_STATES
 from qrts_swarm.core.streams import world_rng
 from qrts_swarm.core.tracks import Track
@@ -92,7 +92,7 @@ class SwarmTable:
             self.received[receivers, sender, row] = self.q_local[sender, row]
             self.view[:, rows] = swarm_aggregate(self.received.take(rows, axis=2).swapaxes(0, 1))  # eq. 3 over senders
         else:
-            self.view[rows] = swarm_aggregate(self.q_local.take(rows, axis=1))  # take: q_local[:, rows], faster
+            refresh_swarm_rows(self.view, self.q_local, rows)
 
     def global_table(self) -> np.ndarray:
         """Q_sw over all agents' tables (what summary.json hashes), whatever the mode."""

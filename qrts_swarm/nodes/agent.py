@@ -2,16 +2,13 @@
 
     qrts-swarm agent --run R --id a5 --connect tcp/127.0.0.1:PORT [--out DIR] [--config FILE]
 
-One tick t, as engine.train does it for every agent at once:
-  observe (eq. 2 update with the current Q_sw view) -> `q_rows` t (always one message: the barrier)
-  -> coordinator: wait for `qsw_rows` t and apply it | p2p: wait for every live listed peer's
-  `q_rows` t and recompute the changed rows of the own view (eq. 3) | independent: no wait
-  -> decide -> `act` t (with the recorded reward). A learner that does not decide at t (holding its
-  action, or avoiding) does not read the view there: it sends `act` t before that wait, not after.
-Missed row messages (a barrier deadline, a fault, a hang): at most once per RESYNC_EVERY_S the agent
-re-fetches by query what it missed (Q_sw, or the peers' tables), never otherwise, so a fault-free
-lockstep run is unchanged. Metrics carry a digest of the view (view_crc at view_tick, every
-DIGEST_EVERY ticks, the same ticks in every agent) for monitors to compare.
+One tick t, as engine.train does it for every agent at once: observe (eq. 2 update with the current
+Q_sw view) -> `q_rows` t -> wait at the barrier for the rows of tick t (nodes/sharing.py: the
+coordinator's `qsw_rows`, or every live listed peer's `q_rows`, or nothing when independent) ->
+decide -> `act` t (with the recorded reward). A learner that does not decide at t (holding its
+action, or avoiding) does not read the view there: it sends `act` t before that wait, not after.
+Metrics carry a digest of the view (view_crc at view_tick, every DIGEST_EVERY ticks, the same ticks
+in every agent) for monitors to compare.
 Without --config the agent waits (logging) until a world answers on the `config` key.
 Start: Q_i from <out>/agents/<id>.npz if it belongs to this run, else the swarm table (coordinator:
 `qsw/table`; p2p: eq. 3 over the peers' `q/<peer>/table`), else zeros. Checkpoints every
@@ -21,7 +18,6 @@ Start: Q_i from <out>/agents/<id>.npz if it belongs to this run, else the swarm 
 from __future__ import annotations
 
 import logging
-import time
 from pathlib import Path
 
 import numpy as np
@@ -31,15 +27,14 @@ from qrts_swarm.core.config import Config
 from qrts_swarm.core.learner import Learners
 from qrts_swarm.core.qrts import swarm_aggregate
 from qrts_swarm.engine import rundir
-from qrts_swarm.nodes.common import (DEFAULT_DEADLINE_S, POLL_S, MemberTables, NodeRuntime, agent_index,
-                                     WorldStarts, fetch_config, from_member, run_q_bound, table_digest)
+from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S, Lockstep, WorldStarts
+from qrts_swarm.nodes.run_config import agent_index, fetch_config, run_q_bound
+from qrts_swarm.nodes.runtime import CHECKPOINT_EVERY, NodeRuntime, table_digest
+from qrts_swarm.nodes.sharing import NO_ROWS, create_share, subscribe_rows
 
 log = logging.getLogger("qrts_swarm.nodes.agent")
-CHECKPOINT_EVERY = 1000
 START_WAIT_S = 10.0  # for the world's / coordinator's token before the warm-start queries (then go on anyway)
-NO_ROWS = np.zeros(0, dtype=np.int64)
 DIGEST_EVERY = 50  # ticks: agents' view digests are taken at the same ticks, so a monitor can compare them
-RESYNC_EVERY_S = 1.0  # p2p anti-entropy: how often peers whose rows were missed are re-queried
 
 
 def checkpoint_path(out: Path, agent_id: str) -> Path:
@@ -58,38 +53,21 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
         # Tokens are declared after queryables: once the world's (and coordinator's) token is seen,
         # the config and qsw/table queries reach them (a get sent before that finds nobody).
         membership.wait_for("world", 1, timeout=START_WAIT_S)
-        if cfg is None:
-            cfg = _config_from_world(bus, membership, node, agent_id)
-            if cfg is None:  # stopped while waiting
-                return 0
+        cfg = cfg or _config_from_world(bus, membership, node, agent_id)
+        if cfg is None:  # stopped while waiting
+            return 0
         bus.q_bound = run_q_bound(cfg)
-        mode = cfg.aggregation
         box = Inbox()
         bus.subscribe(keys.tick(run_id), "tick", box)
-        if mode == "coordinator":
-            bus.subscribe(keys.qsw(run_id), "qsw_rows", box)
-        elif mode == "p2p":
-            bus.subscribe(keys.q_rows_all(run_id), "q_rows", box)
-        if mode == "coordinator":
+        subscribe_rows(cfg.aggregation, bus, box)
+        if cfg.aggregation == "coordinator":
             membership.wait_for("coordinator", 1, timeout=START_WAIT_S)
-
         q_init, source, table_tick, q_swarm, peers = _warm_start(bus, cfg, agent_id, out)
         learners = Learners(cfg, [agent_index(agent_id)], cfg.seed, q_init=q_init)
-        q_own = learners.q_local[0]
-        state = {"tick": table_tick}
+        q_own, position = learners.q_local[0], {"tick": table_tick}
         bus.serve(keys.q_table(run_id, agent_id), "table",
-                  lambda: {"tick": state["tick"], "owner": agent_id, "q": q_own.copy()})
-        if mode == "coordinator":
-            view = np.array(q_swarm if q_swarm is not None else learners.q_local[0])
-            swarm = None
-        elif mode == "p2p":
-            swarm = MemberTables()
-            for peer, table in peers.items():
-                swarm.add(peer, table)
-            swarm.add(agent_id, q_own)
-            view = swarm.view
-        else:
-            swarm, view = None, learners.q_local  # Q' = Q_i: plain Q-learning
+                  lambda: {"tick": position["tick"], "owner": agent_id, "q": q_own.copy()})
+        share = create_share(cfg.aggregation, bus, membership, agent_id, learners.q_local, q_swarm, peers)
         bus.declare_token()
 
         def save(tick: int, why: str) -> None:
@@ -98,99 +76,74 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
                                    {"run_id": run_id, "id": agent_id, "tick": tick, "source": why}, keep_previous=True)
 
         save(table_tick, source)
-        log.info("%s: started from %s (tick %d), aggregation %s", agent_id, source, table_tick, mode)
-        act_key, rows_key = keys.act(run_id, agent_id), keys.q_rows(run_id, agent_id)
-        bus.publisher(act_key), bus.publisher(rows_key)
-        loop = _Loop(box, membership, node, agent_id, deadline_s, world_starts)
+        log.info("%s: started from %s (tick %d), aggregation %s", agent_id, source, table_tick, cfg.aggregation)
+        act_key = keys.act(run_id, agent_id)
+        bus.publisher(act_key)
+        lockstep = Lockstep(box, membership, node.stop, deadline_s, world_starts, name=agent_id)
+        metrics = _Metrics(node, cfg, learners, share, lockstep, table_tick)
         episode = None
-        digest = {"view_tick": table_tick, "view_crc": table_digest(view)}
-        last_resync = time.monotonic()
-
-        def figures() -> dict:
-            return dict(reward=float(learners.rewards[0]), late=loop.late, missed=loop.missed,
-                        rows_filled=int(np.count_nonzero(np.any(view.reshape(-1, 3) != 0, axis=1))), resyncs=loop.resyncs, **digest)
-
         node.loop_started()
         while not node.stop.is_set():
-            if mode != "independent" and loop.unheard and time.monotonic() - last_resync >= RESYNC_EVERY_S:
-                last_resync = time.monotonic()
-                _resync(bus, swarm, view, loop, agent_id)
-            message = loop.next_tick()
-            if message is None:
-                if loop.idle:  # no tick for a while (run over, world gone): keep the view and metrics fresh
-                    crc = table_digest(view)
-                    if (digest["view_tick"], digest["view_crc"]) != (state["tick"], crc):  # e.g. rows re-synced
-                        digest.update(view_tick=state["tick"], view_crc=crc)
-                        node.publish_metrics(state["tick"], **figures())
-                    node.tick_done(state["tick"], **figures())
+            share.resync_if_due(lockstep)
+            message = lockstep.next_tick(share.apply)
+            if message is None or agent_id not in message["agents"]:  # no tick yet, or not (yet) in the lockstep
+                if message is None and lockstep.idle:  # no tick for a while (run over, world gone)
+                    metrics.idle(position["tick"])
                 continue
-            t = message["tick"]
-            try:
-                me = message["agents"].index(agent_id)
-            except ValueError:
-                continue  # not (yet) in the lockstep
+            t, me = message["tick"], message["agents"].index(agent_id)
             if message["episode"] != episode:
                 learners.reset_episode()
                 episode = message["episode"]
-            in_range = message["in_range"][me] if "in_range" in message else None
-            members = message["agents"]
-
-            def apply(m: dict) -> None:  # a row message of this tick or an older one
-                if m["kind"] == "qsw_rows":
-                    view[m["states"]] = m["values"]
-                elif m["agent"] != agent_id and (in_range is None or _in_range(in_range, members, m["agent"])):
-                    if not from_member(bus, membership, m["agent"], members, swarm.index):
-                        return
-                    swarm.set_rows(m["agent"], m["states"], m["values"])
-
-            loop.apply_stashed(t - 1, apply)
-            if swarm is not None:
-                swarm.refresh()
-            sl = slice(me, me + 1)
-            changed = learners.observe(message["distances"][sl], message["inside"][sl], message["nearby"][sl], view)
-            states = NO_ROWS if changed[0] < 0 else changed
-            bus.put(rows_key, "q_rows", tick=t, agent=agent_id, states=states, values=q_own[states])
-            if mode == "p2p":
-                swarm.set_rows(agent_id, states, q_own[states])
-
-            def barrier(acted: bool) -> None:  # every row message of tick t in: the view is the engine's after t
-                if mode == "coordinator":
-                    loop.barrier(t, {keys.COORDINATOR_ID}, "coordinator", apply, lambda m: keys.COORDINATOR_ID, acted)
-                elif mode == "p2p":
-                    loop.barrier(t, set(members) - {agent_id}, "agent", apply, lambda m: m["agent"], acted)
-                    swarm.refresh()
-
-            # Only a deciding learner reads the view in decide(): one that holds or avoids acts first and
-            # takes the rows after (before its next observe), so the world steps while they travel.
-            acts_first = not learners.deciding[0]
+            share.begin(message, lockstep)
+            changed = learners.observe(message["distances"][me:me + 1], message["inside"][me:me + 1],
+                                       message["nearby"][me:me + 1], share.view)
+            share.send_own(t, NO_ROWS if changed[0] < 0 else changed)
+            acts_first = not learners.deciding[0]  # it holds or avoids: act now, take the rows while the world steps
             if not acts_first:
-                barrier(acted=False)
-            actions = learners.decide(view, message["training"])
-            bus.put(act_key, "act", tick=t, agent=agent_id, action=int(actions[0]),
-                    reward=float(learners.rewards[0]))
+                share.wait_rows(lockstep, t, acted=False)
+            action = int(learners.decide(share.view, message["training"])[0])
+            bus.put(act_key, "act", tick=t, agent=agent_id, action=action, reward=float(learners.rewards[0]))
             if acts_first:
-                barrier(acted=True)
-            ticks_done += 1
-            state["tick"] = t + 1
+                share.wait_rows(lockstep, t, acted=True)
+            ticks_done, position["tick"] = ticks_done + 1, t + 1
             if checkpoint_every and ticks_done % checkpoint_every == 0:
                 save(t + 1, "periodic")
-            epsilon = cfg.learning.epsilon if message["training"] else cfg.learning.eval_epsilon
-            if t % DIGEST_EVERY == 0:  # every agent publishes at the same ticks: views comparable by a monitor
-                digest.update(view_tick=t, view_crc=table_digest(view))
-                node.publish_metrics(t + 1, epsilon=epsilon, **figures())
-            elif node.metrics_due():
-                node.publish_metrics(t + 1, epsilon=epsilon, **figures())
-        save(state["tick"], "exit")
+            metrics.tick(t, message["training"])
+        save(position["tick"], "exit")
     finally:
         node.finish({"ticks": ticks_done})
     return ticks_done
 
 
-def _in_range(in_range_row: np.ndarray, members: list[str], sender: str) -> bool:
-    try:
-        return bool(in_range_row[members.index(sender)])
-    except ValueError:
-        return False
+class _Metrics:
+    """The agent's `metrics`: reward, barrier counters, filled rows and a digest of the view taken at the
+    same ticks in every agent (so a monitor can compare views)."""
+
+    def __init__(self, node: NodeRuntime, cfg: Config, learners: Learners, share, lockstep: Lockstep, tick: int):
+        self.node, self.cfg, self.learners, self.share, self.lockstep = node, cfg, learners, share, lockstep
+        self.digest = {"view_tick": tick, "view_crc": table_digest(share.view)}
+
+    def figures(self) -> dict:
+        view = self.share.view
+        return dict(reward=float(self.learners.rewards[0]), late=self.lockstep.late, missed=self.lockstep.missed,
+                    rows_filled=int(np.count_nonzero(np.any(view.reshape(-1, 3) != 0, axis=1))),
+                    resyncs=self.share.resyncs, **self.digest)
+
+    def idle(self, tick: int) -> None:
+        """Between runs or without a world: publish a changed view (e.g. rows re-synced) and the usual metrics."""
+        crc = table_digest(self.share.view)
+        if (self.digest["view_tick"], self.digest["view_crc"]) != (tick, crc):
+            self.digest.update(view_tick=tick, view_crc=crc)
+            self.node.publish_metrics(tick, **self.figures())
+        self.node.tick_done(tick, **self.figures())
+
+    def tick(self, t: int, training: bool) -> None:
+        epsilon = self.cfg.learning.epsilon if training else self.cfg.learning.eval_epsilon
+        if t % DIGEST_EVERY == 0:
+            self.digest.update(view_tick=t, view_crc=table_digest(self.share.view))
+            self.node.publish_metrics(t + 1, epsilon=epsilon, **self.figures())
+        elif self.node.metrics_due():
+            self.node.publish_metrics(t + 1, epsilon=epsilon, **self.figures())
 
 
 def _config_from_world(bus: Bus, membership: Membership, node: NodeRuntime, agent_id: str) -> Config | None:
@@ -247,111 +200,8 @@ def _catch_up(bus: Bus, agent_id: str, q_checkpoint: np.ndarray, checkpoint_tick
     return q_copy
 
 
-def _resync(bus: Bus, swarm: MemberTables | None, view: np.ndarray, loop: "_Loop", agent_id: str) -> None:
-    """Anti-entropy after a missed row message: coordinator mode, the whole Q_sw again (`qsw/table`);
-    p2p, the whole tables of the peers whose rows were missed (the rows that follow keep them current)."""
-    loop.resyncs += 1
-    if swarm is None:
-        replies = bus.get(keys.qsw_table(bus.run_id), "table", timeout=0.5)
-        if replies:
-            view[:] = replies[0][1]["q"]
-            loop.unheard.clear()
-        return
-    for _, m in bus.get(keys.q_table_all(bus.run_id), "table", timeout=0.5):
-        if m["owner"] in loop.unheard and m["owner"] != agent_id:
-            swarm.set_table(m["owner"], m["q"])
-            loop.unheard.discard(m["owner"])
-    loop.unheard &= set(loop.membership.ids("agent"))  # a departed peer has nothing more to send
-    swarm.refresh()
-
-
 def _peer_tables(bus: Bus, agent_id: str, cfg: Config) -> dict[str, np.ndarray]:
     if cfg.aggregation != "p2p":
         return {}
     replies = bus.get(keys.q_table_all(bus.run_id), "table", timeout=2.0)
     return {m["owner"]: np.array(m["q"]) for _, m in replies if m["owner"] != agent_id}
-
-
-class _Loop:
-    """The agent's inbox: ticks in order, row messages of a tick not yet reached kept aside."""
-
-    def __init__(self, box: Inbox, membership: Membership, node: NodeRuntime, agent_id: str, deadline_s: float,
-                 world_starts: WorldStarts):
-        self.box, self.membership, self.node = box, membership, node
-        self.agent_id, self.deadline_s = agent_id, deadline_s
-        self.current = -1
-        self.stash: list[dict] = []  # row messages of future ticks
-        self.next: dict | None = None  # a tick that arrived while waiting at a barrier
-        self.late = self.missed = self.resyncs = 0
-        self.unheard: set[str] = set()  # peers with a row message missed (p2p: re-synced by query)
-        self.idle = False  # the last wait saw no message
-        self._world_starts, self._starts_seen = world_starts, world_starts.count
-
-    def next_tick(self) -> dict | None:
-        if self._world_starts.count != self._starts_seen:  # a restarted world counts from its snapshot again
-            self._starts_seen = self._world_starts.count
-            self.current, self.stash = -1, []
-        if self.next is not None:
-            message, self.next = self.next, None
-        else:
-            item = self.box.get(0.25)
-            self.idle = item is None
-            if item is None:
-                return None
-            message = item[1]
-        if message["kind"] != "tick":
-            self.stash.append(message)
-            return None
-        if message["tick"] <= self.current:
-            return None
-        self.current = message["tick"]
-        return message
-
-    def apply_stashed(self, upto: int, apply) -> None:
-        keep = []
-        for message in self.stash:
-            if message["tick"] <= upto:
-                apply(message)
-            else:
-                keep.append(message)
-        self.stash = keep
-
-    def barrier(self, tick: int, senders: set[str], role: str, apply, sender_of, acted: bool = False) -> None:
-        """Apply row messages until every live sender's message of `tick` is in (or deadline / newer tick).
-        `acted`: this agent's act of `tick` is out, so tick + 1 may come first (kept for next_tick)."""
-        keep = []
-        for message in self.stash:
-            if message["tick"] <= tick:
-                apply(message)
-                if message["tick"] == tick:
-                    senders.discard(sender_of(message))
-            else:
-                keep.append(message)
-        self.stash = keep
-        deadline = time.monotonic() + self.deadline_s
-        while senders and not self.node.stop.is_set():
-            item = self.box.get(POLL_S)
-            if item is None:
-                senders &= set(self.membership.ids(role))
-                if time.monotonic() > deadline:
-                    self.missed += 1
-                    self.unheard |= senders
-                    return
-                continue
-            message = item[1]
-            if message["kind"] == "tick":
-                if message["tick"] > tick:
-                    self.next = message
-                    if message["tick"] > tick + acted:  # the world moved on without us
-                        self.missed += 1
-                        self.unheard |= senders
-                        return
-                continue
-            if message["tick"] > tick:
-                self.stash.append(message)
-                continue
-            apply(message)
-            if message["tick"] == tick:
-                senders.discard(sender_of(message))
-            else:
-                self.late += 1

@@ -2,26 +2,28 @@
 
     qrts-swarm coordinator --run R --out DIR --config DIR/run.json --connect tcp/127.0.0.1:PORT
 
-Tick t: wait for `q_rows` t from every live agent listed in `tick` t (deadline), recompute the
-changed Q_sw rows, publish `qsw_rows` t (always one message: the agents' barrier). A departed
-agent's rows stay in Q_sw. Answers `qsw/table` (warm start of a late agent; `tick` = ticks folded
-in) and checkpoints Q_sw and the member tables to <out>/coordinator.npz.
+Tick t: wait at the barrier for `q_rows` t from every live agent listed in `tick` t (deadline),
+recompute the changed Q_sw rows, publish `qsw_rows` t (always one message: the agents' barrier). A
+departed agent's rows stay in Q_sw; late rows still count, folded into the next tick's refresh.
+Answers `qsw/table` (warm start of a late agent; `tick` = ticks folded in) and `qsw/member/<id>`
+(a restarted agent's rows published after its checkpoint), and checkpoints Q_sw and the member
+tables to <out>/coordinator.npz.
 """
 
 from __future__ import annotations
 
 import logging
-import time
 from pathlib import Path
 
 from qrts_swarm.bus import Bus, Inbox, Membership, SessionOptions, keys
 from qrts_swarm.core.config import Config
+from qrts_swarm.core.qrts import MemberTables
 from qrts_swarm.engine import rundir
-from qrts_swarm.nodes.common import (DEFAULT_DEADLINE_S, POLL_S, MemberTables, NodeRuntime, WorldStarts,
-                                     from_member, run_q_bound, table_digest)
+from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S, Lockstep, WorldStarts
+from qrts_swarm.nodes.run_config import from_member, run_q_bound
+from qrts_swarm.nodes.runtime import CHECKPOINT_EVERY, NodeRuntime, table_digest
 
 log = logging.getLogger("qrts_swarm.nodes.coordinator")
-CHECKPOINT_EVERY = 1000
 
 
 def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
@@ -29,37 +31,16 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
     bus = Bus.open(opts, run_id, "coordinator", keys.COORDINATOR_ID, q_bound=run_q_bound(cfg), token=False)
     node = NodeRuntime(bus, out)
     swarm = MemberTables()
-    state = {"tick": 0}
+    folded = {"tick": 0}  # ticks folded into Q_sw, as `qsw/table` answers
     ticks = 0
     try:
         box = Inbox()
         bus.subscribe(keys.tick(run_id), "tick", box)
         bus.subscribe(keys.q_rows_all(run_id), "q_rows", box)
-
-        def whole_table() -> dict:
-            with swarm.lock:
-                return {"tick": state["tick"], "owner": keys.COORDINATOR_ID, "q": swarm.view.copy()}
-
-        bus.serve(keys.qsw_table(run_id), "table", whole_table)
-
-        def member_table(query_key: str) -> tuple[str, dict] | None:
-            """A restarted agent gets back the rows it published after its last checkpoint."""
-            try:
-                agent = keys.parse(query_key).node_id  # a wildcard query names no one: no reply
-            except keys.BadKey:
-                return None
-            with swarm.lock:
-                table = swarm.table_of(agent)
-                if table is None:
-                    return None
-                return keys.qsw_member(run_id, agent), {"tick": state["tick"], "owner": agent, "q": table.copy()}
-
-        bus.serve_each(keys.qsw_member_all(run_id), "table", member_table)
+        _serve_tables(bus, swarm, folded)
         world_starts = WorldStarts(bus)  # a restarted world replays ticks from its snapshot: count them again
         membership = Membership(bus, on_change=world_starts)
-        starts_seen = world_starts.count
         restored = _from_checkpoint(bus, swarm, out)
-        first_tick = True
         bus.declare_token()
         qsw_key = keys.qsw(run_id)
         bus.publisher(qsw_key)
@@ -68,80 +49,30 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             if out is not None:
                 with swarm.lock:
                     rundir.save_tables(out / "coordinator.npz", swarm.view, {
-                        "run_id": run_id, "tick": state["tick"], "members": list(swarm.ids), "source": why},
+                        "run_id": run_id, "tick": folded["tick"], "members": list(swarm.ids), "source": why},
                         q_local=swarm.members().copy(), keep_previous=True)
 
-        stash: list[dict] = []  # q_rows of ticks not reached yet
-        pending_tick: dict | None = None
-        current = -1
+        def apply(rows: dict, on_time: bool) -> bool:  # a late row still counts
+            if not from_member(bus, membership, rows["agent"], swarm.index):
+                return False
+            swarm.set_rows(rows["agent"], rows["states"], rows["values"])
+            return True
+
+        lockstep = Lockstep(box, membership, node.stop, deadline_s, world_starts, name="coordinator")
+        first_tick = True
         node.loop_started()
         while not node.stop.is_set():
-            if world_starts.count != starts_seen:
-                starts_seen, current, stash = world_starts.count, -1, []
-            if pending_tick is None:
-                item = box.get(0.25)
-                if item is None:
-                    continue
-                message = item[1]
-            else:
-                message, pending_tick = pending_tick, None
-            if message["kind"] == "q_rows":
-                if not from_member(bus, membership, message["agent"], swarm.index):
-                    continue
-                if message["tick"] > current:
-                    stash.append(message)
-                else:  # late rows still count: folded into the next tick's refresh
-                    swarm.set_rows(message["agent"], message["states"], message["values"])
+            message = lockstep.next_tick(apply)
+            if message is None:
                 continue
-            if message["tick"] <= current:
-                continue
-            t = current = message["tick"]
-            ask = list(message["agents"]) if first_tick else [a for a in message["agents"] if a not in swarm.index]
-            for agent in message["agents"]:
-                swarm.add(agent)
-            waiting = set(message["agents"])
-            keep = []
-            for rows in stash:
-                if rows["tick"] <= t:
-                    swarm.set_rows(rows["agent"], rows["states"], rows["values"])
-                    if rows["tick"] == t:
-                        waiting.discard(rows["agent"])
-                else:
-                    keep.append(rows)
-            stash = keep
-            if t > 0 and ask:  # after the stashed rows: a member's own table is newer than any row of it
-                answered = _adopt(bus, swarm, ask)  # mid-run: a (re)started coordinator or a late member
-                if first_tick:
-                    restored["query"] = answered
-            if first_tick and restored:
-                log.info("coordinator: rebuilt Q_sw from %s", restored)
+            t = message["tick"]
+            waiting = _start_tick(bus, swarm, lockstep, message, apply, restored if first_tick else None)
             first_tick = False
-            deadline = time.monotonic() + deadline_s
-            while waiting and not node.stop.is_set():
-                item = box.get(POLL_S)
-                if item is None:
-                    waiting &= set(membership.ids("agent"))
-                    if waiting and time.monotonic() > deadline:
-                        log.warning("coordinator: tick %d: no rows from %s within %.1f s", t, sorted(waiting), deadline_s)
-                        break
-                    continue
-                rows = item[1]
-                if rows["kind"] == "tick":
-                    if rows["tick"] > t:  # t + 1 is normal: agents that do not decide at t act before our rows
-                        pending_tick = rows
-                        if rows["tick"] > t + 1:  # the world moved on: publish what we have
-                            break
-                    continue
-                if not from_member(bus, membership, rows["agent"], swarm.index):
-                    continue
-                if rows["tick"] > t:
-                    stash.append(rows)
-                    continue
-                swarm.set_rows(rows["agent"], rows["states"], rows["values"])  # a late row still counts
-                waiting.discard(rows["agent"])
+            # slack 1: agents that do not decide at t act before our rows, so tick t + 1 may come first
+            lockstep.wait(t, waiting, "agent", _sender, apply, slack=1)
             with swarm.lock:
                 changed = swarm.refresh()
-                state["tick"] = t + 1
+                folded["tick"] = t + 1
             bus.put(qsw_key, "qsw_rows", tick=t, states=changed, values=swarm.view[changed], members=swarm.ids)
             ticks += 1
             if checkpoint_every and ticks % checkpoint_every == 0:
@@ -154,6 +85,30 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
     finally:
         node.finish({"ticks": ticks, "members": list(swarm.ids)})
     return ticks
+
+
+def _serve_tables(bus: Bus, swarm: MemberTables, folded: dict[str, int]) -> None:
+    """`qsw/table` (Q_sw, for a late agent's warm start) and `qsw/member/<id>` (a restarted agent gets back the
+    rows it published after its last checkpoint)."""
+    run_id = bus.run_id
+
+    def whole_table() -> dict:
+        with swarm.lock:
+            return {"tick": folded["tick"], "owner": keys.COORDINATOR_ID, "q": swarm.view.copy()}
+
+    def member_table(query_key: str) -> tuple[str, dict] | None:
+        try:
+            agent = keys.parse(query_key).node_id  # a wildcard query names no one: no reply
+        except keys.BadKey:
+            return None
+        with swarm.lock:
+            table = swarm.table_of(agent)
+            if table is None:
+                return None
+            return keys.qsw_member(run_id, agent), {"tick": folded["tick"], "owner": agent, "q": table.copy()}
+
+    bus.serve(keys.qsw_table(run_id), "table", whole_table)
+    bus.serve_each(keys.qsw_member_all(run_id), "table", member_table)
 
 
 def _from_checkpoint(bus: Bus, swarm: MemberTables, out: Path | None) -> dict[str, list[str]] | None:
@@ -170,6 +125,30 @@ def _from_checkpoint(bus: Bus, swarm: MemberTables, out: Path | None) -> dict[st
         except rundir.CheckpointError as exc:
             log.warning("coordinator: %s; rebuilding from the members' tables only", exc)
     return sources
+
+
+def _start_tick(bus: Bus, swarm: MemberTables, lockstep: Lockstep, message: dict, apply,
+                restored: dict[str, list[str]] | None) -> set[str]:
+    """Tick t begins: every listed agent is a member, the rows kept for t are in; a member this process holds
+    no table of (every member, on the first tick: `restored` is given then) is adopted whole. Returns the
+    agents whose rows of t are still awaited."""
+    t = message["tick"]
+    newcomers = [a for a in message["agents"] if restored is not None or a not in swarm.index]
+    for agent in message["agents"]:
+        swarm.add(agent)
+    waiting = set(message["agents"])
+    lockstep.apply_kept(t, apply, waiting, _sender)
+    if t > 0 and newcomers:  # after the kept rows: a member's own table is newer than any row of it
+        answered = _adopt(bus, swarm, newcomers)  # mid-run: a (re)started coordinator or a late member
+        if restored is not None:
+            restored["query"] = answered
+    if restored:
+        log.info("coordinator: rebuilt Q_sw from %s", restored)
+    return waiting
+
+
+def _sender(rows: dict) -> str:
+    return rows["agent"]
 
 
 def _adopt(bus: Bus, swarm: MemberTables, agents: list[str]) -> list[str]:

@@ -9,7 +9,7 @@ fixed 30 Hz; an action that misses its tick applies on the next one (the tick co
 A new agent token joins the lockstep SETTLE_S later (its subscriptions have reached every node by
 then), on a robot added at a random free pose (or its old robot if it rejoins).
 Snapshots: every --snapshot-every ticks the world writes <out>/world/record-<from>.npz (the record
-rows since the last snapshot) and then, atomically, <out>/world/snapshot.pkl (tick, episode, poses,
+rows since the last snapshot) and then, atomically, <out>/world/snapshot.json (tick, episode, poses,
 rng state, robots, members, counters). A world started on a run directory holding a snapshot of the
 same run resumes from it: poses and tick of the snapshot, record rows up to it.
 """
@@ -32,8 +32,10 @@ from qrts_swarm.core.state import STRAIGHT
 from qrts_swarm.core.streams import world_rng
 from qrts_swarm.core.world import World
 from qrts_swarm.engine import rundir
-from qrts_swarm.nodes.common import (CONFIG_REQUEST, DEFAULT_DEADLINE_S, POLL_S, NodeRuntime, agent_index,
-                                     config_as_data, run_q_bound)
+from qrts_swarm.core.qrts import MEMBER_CAPACITY
+from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S, Lockstep
+from qrts_swarm.nodes.run_config import CONFIG_REQUEST, agent_index, config_as_data, run_q_bound
+from qrts_swarm.nodes.runtime import NodeRuntime
 
 log = logging.getLogger("qrts_swarm.nodes.world")
 REALTIME_HZ = 30.0
@@ -60,76 +62,41 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
     tick_key = keys.tick(run_id)
     bus.publisher(tick_key)
     record = _Record(cfg.episodes * cfg.iterations)
+    acts_barrier = Lockstep(acts, membership, node.stop, deadline_s, name="world")
     tick = 0
     try:
         snapshot = _load_snapshot(out, run_id, record) if out is not None else None
         if not _wait_to_start(cfg, membership, node, start_timeout_s, resuming=snapshot is not None):
             return 0
-        join_rng = np.random.default_rng([cfg.seed, 7])  # poses of late robots; leaves the world's stream alone
-        if snapshot is None:
-            initial = sorted(membership.ids("agent"), key=agent_index)
-            world = World(cfg, len(initial), world_rng(cfg.seed))
-            robots = {agent: i for i, agent in enumerate(initial)}  # agent id -> robot index
-            lockstep = list(initial)  # members of the next tick, in robot order
-            for agent in initial:
-                record.join(agent, robots[agent], 0)
-            last_actions = np.full(len(initial), STRAIGHT, dtype=np.int64)
-            first_episode, first_iteration = 0, 0
-        else:
-            world = World(cfg, len(snapshot["robots"]), world_rng(cfg.seed))
-            world.rng.bit_generator.state = snapshot["rng"]
-            join_rng.bit_generator.state = snapshot["join_rng"]
-            world.violations, world.avoiding_ticks = snapshot["violations"], snapshot["avoiding_ticks"]
-            robots, lockstep, last_actions = snapshot["robots"], snapshot["lockstep"], snapshot["last_actions"]
-            tick, first_episode, first_iteration = snapshot["tick"], snapshot["episode"], snapshot["iteration"]
+        swarm = _Robots(cfg, membership, record, snapshot)
+        if snapshot is not None:
             roster_changed.set()  # members that left while the world was down are dropped at the first tick
-            log.info("world: resumed from its snapshot at tick %d (episode %d)", tick, first_episode)
-        snapshot_from = tick
-        seen_at: dict[str, float] = {}
+        world, tick = swarm.world, swarm.first_tick
+        snapshot_from, obs = tick, None
         period = 1.0 / REALTIME_HZ
         clock_start = time.monotonic() - tick * period
-        world.observe()  # loads the compiled sensor kernels (~0.3 s of CPU once) before the loop's CPU count starts
+        world.observe()  # loads the compiled sensor kernels before the loop's CPU count starts
         node.loop_started()
-        for episode in range(first_episode, cfg.episodes):
-            if snapshot is not None and episode == first_episode:
-                obs = world.reset(poses=snapshot["poses"])
-            else:
-                obs = world.reset()
-            for iteration in range(first_iteration if episode == first_episode else 0, cfg.iterations):
-                if node.stop.is_set():
-                    break
-                if out is not None and snapshot_every and tick % snapshot_every == 0 and tick > snapshot_from:
-                    _save_snapshot(out, run_id, record, snapshot_from, tick, episode, iteration, world, join_rng,
-                                   robots, lockstep, last_actions)
-                    snapshot_from = tick
-                grew = False
-                if roster_changed.is_set() or seen_at:
-                    roster_changed.clear()
-                    lockstep, grew = _update_members(membership, lockstep, robots, seen_at, world, join_rng,
-                                                     record, tick)
-                if grew:
-                    last_actions = np.concatenate((last_actions, np.full(world.n - len(last_actions), STRAIGHT)))
-                    obs = world.observe()
-                idx = np.fromiter((robots[a] for a in lockstep), dtype=np.int64, count=len(lockstep))
-                fields = dict(tick=tick, episode=episode, training=True, agents=lockstep,
-                              distances=obs.distances[idx], inside=obs.inside[idx], nearby=obs.nearby[idx],
-                              poses=obs.poses[:, idx])
-                if cfg.aggregation == "p2p" and cfg.comm_range > 0:
-                    xy = fields["poses"][:2]  # the same in-range rule as engine.train.SwarmTable
-                    fields["in_range"] = np.hypot(xy[0][:, None] - xy[0], xy[1][:, None] - xy[1]) <= cfg.comm_range
-                bus.tick_guard.advance(tick)  # acts outside the window around this tick are refused
-                bus.put(tick_key, "tick", **fields)
-                until = clock_start + (tick + 1) * period if cfg.clock == "realtime" else None
-                _collect_acts(acts, tick, lockstep, robots, last_actions, record, membership, node,
-                              deadline_s, until)
-                record.observe(tick, idx, obs.inside[idx], obs.nearby[idx])
-                obs = world.step(last_actions)
-                tick += 1
-                if node.metrics_due():  # recent_mcr() then averages the rewards since the last metrics
-                    node.publish_metrics(tick, episode=episode, members=len(lockstep), mcr=record.recent_mcr(),
-                                         late_ticks=record.late_ticks, deadline_misses=record.deadline_misses)
+        for episode, iteration in _iterations(cfg, tick):
             if node.stop.is_set():
                 break
+            if iteration == 0 or obs is None:  # a new episode, or the snapshot's poses on resuming
+                obs = world.reset(poses=snapshot["poses"] if obs is None and snapshot is not None else None)
+            if out is not None and snapshot_every and tick % snapshot_every == 0 and tick > snapshot_from:
+                _save_snapshot(out, run_id, record, snapshot_from, tick, episode, iteration, swarm)
+                snapshot_from = tick
+            if (roster_changed.is_set() or swarm.seen_at) and swarm.update(membership, record, tick, roster_changed):
+                obs = world.observe()  # a robot was added
+            fields, idx = swarm.tick_fields(cfg, obs, tick, episode)
+            bus.tick_guard.advance(tick)  # acts outside the window around this tick are refused
+            bus.put(tick_key, "tick", **fields)
+            until = clock_start + (tick + 1) * period if cfg.clock == "realtime" else None
+            _collect_acts(acts_barrier, tick, swarm.members, swarm.robots, swarm.last_actions, record, node, until)
+            record.observe(tick, idx, obs.inside[idx], obs.nearby[idx])
+            obs, tick = world.step(swarm.last_actions), tick + 1
+            if node.metrics_due():  # recent_mcr() then averages the rewards since the last metrics
+                node.publish_metrics(tick, episode=episode, members=len(swarm.members), mcr=record.recent_mcr(),
+                                     late_ticks=record.late_ticks, deadline_misses=record.deadline_misses)
         record.finish(tick)
         if out is not None:
             record.write(out, tick, world, time.monotonic() - clock_start)
@@ -140,12 +107,82 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
     return tick
 
 
+def _iterations(cfg: Config, first_tick: int):
+    """(episode, iteration) of every tick from `first_tick` to the end of the run."""
+    for tick in range(first_tick, cfg.episodes * cfg.iterations):
+        yield divmod(tick, cfg.iterations)
+
+
+class _Robots:
+    """The world's robots and who drives them: agent id -> robot, the members of the next tick (in robot
+    order), every robot's last command, and tokens seen but not yet admitted."""
+
+    def __init__(self, cfg: Config, membership: Membership, record: "_Record", snapshot: dict | None):
+        self.join_rng = np.random.default_rng([cfg.seed, 7])  # poses of late robots; leaves the world's stream alone
+        self.seen_at: dict[str, float] = {}
+        if snapshot is None:
+            initial = sorted(membership.ids("agent"), key=agent_index)
+            self.world = World(cfg, len(initial), world_rng(cfg.seed))
+            self.robots = {agent: i for i, agent in enumerate(initial)}
+            self.members = list(initial)
+            for agent in initial:
+                record.join(agent, self.robots[agent], 0)
+            self.last_actions = np.full(len(initial), STRAIGHT, dtype=np.int64)
+            self.first_tick = 0
+            return
+        self.world = World(cfg, len(snapshot["robots"]), world_rng(cfg.seed))
+        self.world.rng.bit_generator.state = snapshot["rng"]
+        self.join_rng.bit_generator.state = snapshot["join_rng"]
+        self.world.violations, self.world.avoiding_ticks = snapshot["violations"], snapshot["avoiding_ticks"]
+        self.robots, self.members = snapshot["robots"], snapshot["lockstep"]
+        self.last_actions, self.first_tick = snapshot["last_actions"], snapshot["tick"]
+        log.info("world: resumed from its snapshot at tick %d (episode %d)", self.first_tick, snapshot["episode"])
+
+    def update(self, membership: Membership, record: "_Record", tick: int, roster_changed: threading.Event) -> bool:
+        """Drop members whose token vanished; add tokens seen SETTLE_S ago (a robot each). True if a robot was added."""
+        roster_changed.clear()
+        alive = set(membership.ids("agent"))
+        kept = [a for a in self.members if a in alive]
+        for agent in set(self.members) - alive:
+            record.leave(agent, tick)
+            log.info("world: %s left at tick %d", agent, tick)
+        now = time.monotonic()
+        grew = False
+        for agent in sorted(alive - set(kept), key=agent_index):
+            if now - self.seen_at.setdefault(agent, now) < SETTLE_S:
+                continue
+            self.seen_at.pop(agent)
+            if agent not in self.robots:
+                self.robots[agent] = self.world.add_robot(self.join_rng)
+                grew = True
+            kept.append(agent)
+            record.join(agent, self.robots[agent], tick)
+            log.info("world: %s joined at tick %d on robot %d", agent, tick, self.robots[agent])
+        for agent in list(self.seen_at):
+            if agent not in alive:
+                self.seen_at.pop(agent)
+        self.members = sorted(kept, key=lambda a: self.robots[a])
+        if grew:
+            self.last_actions = np.concatenate((self.last_actions,
+                                                np.full(self.world.n - len(self.last_actions), STRAIGHT)))
+        return grew
+
+    def tick_fields(self, cfg: Config, obs, tick: int, episode: int) -> tuple[dict, np.ndarray]:
+        """The `tick` message's fields (the members' observations, in robot order) and their robot indices."""
+        idx = np.fromiter((self.robots[a] for a in self.members), dtype=np.int64, count=len(self.members))
+        fields = dict(tick=tick, episode=episode, training=True, agents=self.members, distances=obs.distances[idx],
+                      inside=obs.inside[idx], nearby=obs.nearby[idx], poses=obs.poses[:, idx])
+        if cfg.aggregation == "p2p" and cfg.comm_range > 0:
+            xy = fields["poses"][:2]  # the same in-range rule as engine.train.SwarmTable
+            fields["in_range"] = np.hypot(xy[0][:, None] - xy[0], xy[1][:, None] - xy[1]) <= cfg.comm_range
+        return fields, idx
+
+
 def snapshot_dir(out: Path) -> Path:
     return out / "world"
 
 
-def _save_snapshot(out, run_id, record, since, tick, episode, iteration, world, join_rng, robots, lockstep,
-                   last_actions) -> None:
+def _save_snapshot(out, run_id, record, since, tick, episode, iteration, swarm: _Robots) -> None:
     """The record rows [since, tick) as a chunk, then the state (atomically, naming the chunks it needs)."""
     folder = snapshot_dir(out)
     buf = io.BytesIO()
@@ -153,10 +190,10 @@ def _save_snapshot(out, run_id, record, since, tick, episode, iteration, world, 
              avoiding=record.avoiding[since:tick], present=record.present[since:tick])
     rundir.atomic_write_bytes(folder / f"record-{since}.npz", buf.getvalue())
     state = {"schema": SNAPSHOT_SCHEMA, "run_id": run_id, "tick": tick, "episode": episode, "iteration": iteration,
-             "poses": world.poses.tolist(), "rng": world.rng.bit_generator.state,
-             "join_rng": join_rng.bit_generator.state, "violations": world.violations.to_dict(),
-             "avoiding_ticks": world.avoiding_ticks.tolist(), "robots": dict(robots), "lockstep": list(lockstep),
-             "last_actions": last_actions.tolist(), "members": [dict(m) for m in record.members],
+             "poses": swarm.world.poses.tolist(), "rng": swarm.world.rng.bit_generator.state,
+             "join_rng": swarm.join_rng.bit_generator.state, "violations": swarm.world.violations.to_dict(),
+             "avoiding_ticks": swarm.world.avoiding_ticks.tolist(), "robots": dict(swarm.robots),
+             "lockstep": list(swarm.members), "last_actions": swarm.last_actions.tolist(), "members": [dict(m) for m in record.members],
              "robot_ids": sorted(record.robot_ids.items()), "late": [record.late_ticks, record.late_acts,
                                                                      record.deadline_misses]}
     # JSON, not pickle: loading a run directory must never run code from it (floats round-trip exactly)
@@ -213,61 +250,29 @@ def _wait_to_start(cfg: Config, membership: Membership, node: NodeRuntime, timeo
     return not node.stop.is_set()
 
 
-def _update_members(membership, lockstep, robots, seen_at, world, join_rng, record, tick):
-    """Drop members whose token vanished; add tokens seen SETTLE_S ago (a robot each). -> (lockstep, robot added)."""
-    alive = set(membership.ids("agent"))
-    kept = [a for a in lockstep if a in alive]
-    for agent in set(lockstep) - alive:
-        record.leave(agent, tick)
-        log.info("world: %s left at tick %d", agent, tick)
-    now = time.monotonic()
-    grew = False
-    for agent in sorted(alive - set(kept), key=agent_index):
-        if now - seen_at.setdefault(agent, now) < SETTLE_S:
-            continue
-        seen_at.pop(agent)
-        if agent not in robots:
-            robots[agent] = world.add_robot(join_rng)
-            grew = True
-        kept.append(agent)
-        record.join(agent, robots[agent], tick)
-        log.info("world: %s joined at tick %d on robot %d", agent, tick, robots[agent])
-    for agent in list(seen_at):
-        if agent not in alive:
-            seen_at.pop(agent)
-    kept.sort(key=lambda a: robots[a])
-    return kept, grew
+def _collect_acts(barrier: Lockstep, tick, members, robots, last_actions, record, node, until) -> None:
+    """Wait at the barrier for act(tick) from every live member (lockstep) or until `until` (realtime); every
+    act received sets its robot's command (a late one applies on the next tick)."""
 
+    def apply(message: dict, on_time: bool) -> bool:
+        robot = robots.get(message["agent"])
+        if robot is None:
+            node.bus.reject("unknown_sender", f"act from {message['agent']!r}, not a robot of this run")
+            return False
+        last_actions[robot] = message["action"]
+        if on_time:
+            record.reward(tick, robot, message.get("reward"))
+        return True
 
-def _collect_acts(acts, tick, lockstep, robots, last_actions, record, membership, node, deadline_s, until):
-    """Wait for act(tick) from every live member (lockstep) or until `until` (realtime)."""
-    waiting = set(lockstep)
-    deadline = time.monotonic() + deadline_s
-    while waiting and not node.stop.is_set():
-        now = time.monotonic()
-        if until is not None and now >= until:
-            record.late_ticks += 1
-            return
-        item = acts.get(POLL_S if until is None else max(0.0, min(POLL_S, until - now)))
-        if item is not None:
-            message = item[1]
-            agent = message["agent"]
-            if agent not in robots:
-                node.bus.reject("unknown_sender", f"act from {agent!r}, not a robot of this run")
-                continue
-            last_actions[robots[agent]] = message["action"]  # a late action applies on the next tick
-            if message["tick"] == tick and agent in waiting:
-                waiting.discard(agent)
-                record.reward(tick, robots[agent], message.get("reward"))
-            elif message["tick"] < tick:
-                record.late_acts += 1
-            continue
-        waiting &= set(membership.ids("agent"))
-        if until is None and time.monotonic() > deadline:
-            record.deadline_misses += len(waiting)
-            log.warning("world: tick %d: no action from %s within %.1f s", tick, sorted(waiting), deadline_s)
-            return
-    if until is not None:  # all in early: keep the 30 Hz pace
+    late_before = barrier.late
+    missing = barrier.barrier(tick, set(members), "agent", lambda m: m["agent"], apply, until=until)
+    record.late_acts += barrier.late - late_before
+    if node.stop.is_set():
+        return
+    if missing:
+        record.late_ticks += until is not None
+        record.deadline_misses += len(missing) if until is None else 0
+    elif until is not None:  # all in early: keep the 30 Hz pace
         node.stop.wait(max(0.0, until - time.monotonic()))
 
 
@@ -276,10 +281,10 @@ class _Record:
 
     def __init__(self, ticks: int):
         self.ticks = ticks
-        self.rewards = np.full((ticks, 8), np.nan)
-        self.inside = np.zeros((ticks, 8), dtype=bool)
-        self.avoiding = np.zeros((ticks, 8), dtype=bool)
-        self.present = np.zeros((ticks, 8), dtype=bool)
+        self.rewards = np.full((ticks, MEMBER_CAPACITY), np.nan)
+        self.inside = np.zeros((ticks, MEMBER_CAPACITY), dtype=bool)
+        self.avoiding = np.zeros((ticks, MEMBER_CAPACITY), dtype=bool)
+        self.present = np.zeros((ticks, MEMBER_CAPACITY), dtype=bool)
         self.robot_ids: dict[int, str] = {}
         self.members: list[dict] = []
         self.late_ticks = self.late_acts = self.deadline_misses = 0

@@ -1,0 +1,150 @@
+"""The lockstep barrier every node waits at: one object over an inbox, the membership and a deadline.
+
+    lockstep = Lockstep(box, membership, node.stop, deadline_s, world_starts)
+    message = lockstep.next_tick(apply)                 # agents, coordinator: the next `tick`, in order
+    lockstep.barrier(t, waiting, "agent", sender_of, apply)   # every live sender's message of tick t
+
+What a barrier waits for: every live sender's message of tick t (a sender whose token vanished is
+no longer waited for), or the deadline (the silent senders are counted in `missed` and kept in
+`unheard`), or a `tick` message newer than t + slack (the world moved on), or `until` (the world's
+realtime clock), or the node's stop. Messages of ticks not reached yet are kept aside and applied
+when their tick comes; messages of older ticks are applied at once and counted in `late`.
+`apply(message, on_time)` returns False for a message it refused (counted by the bus), which then
+ticks nobody off; `on_time` is True for the first message of tick t from a sender still waited for.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Any, Callable
+
+from qrts_swarm.bus import Bus, Inbox, Membership
+
+log = logging.getLogger("qrts_swarm.nodes.lockstep")
+POLL_S = 0.02  # how long a barrier wait blocks before it re-checks liveliness and the deadline
+TICK_POLL_S = 0.25  # how long next_tick waits before it returns None (the loop's idle work runs then)
+DEFAULT_DEADLINE_S = 2.0  # lockstep: a silent live member is skipped after this long
+
+Message = dict[str, Any]
+Apply = Callable[[Message, bool], bool]
+
+
+class WorldStarts:
+    """A Membership callback counting world (re)starts: a restarted world replays ticks from its snapshot,
+    so a node resets its tick order (and its bus's tick window) when `count` moves."""
+
+    def __init__(self, bus: Bus):
+        self.bus, self.count = bus, 0
+
+    def __call__(self, event: str, member) -> None:
+        if event == "joined" and member.role == "world":
+            self.bus.tick_guard.current = None  # the window restarts from the world's first tick
+            self.count += 1
+
+
+class Lockstep:
+    """Ticks in order and the per-tick barrier over one inbox (see the module docstring)."""
+
+    def __init__(self, box: Inbox, membership: Membership, stop: threading.Event, deadline_s: float,
+                 world_starts: WorldStarts | None = None, name: str = "node"):
+        self.box, self.membership, self.stop, self.deadline_s = box, membership, stop, deadline_s
+        self.name = name
+        self.current = -1  # the newest tick handed out by next_tick
+        self.kept: list[Message] = []  # messages of ticks not reached yet
+        self.next: Message | None = None  # a tick that arrived while waiting at a barrier
+        self.late = self.missed = 0
+        self.unheard: set[str] = set()  # senders whose message of some tick was missed
+        self.idle = False  # the last next_tick saw no message at all
+        self._world_starts = world_starts
+        self._starts_seen = world_starts.count if world_starts is not None else 0
+
+    def next_tick(self, apply: Apply) -> Message | None:
+        """The next `tick` message newer than every one before, or None (nothing for a while, or another
+        message: applied if its tick is reached, else kept)."""
+        if self._world_starts is not None and self._world_starts.count != self._starts_seen:
+            self._starts_seen = self._world_starts.count  # a restarted world counts from its snapshot again
+            self.current, self.kept = -1, []
+        if self.next is not None:
+            message, self.next = self.next, None
+        else:
+            item = self.box.get(TICK_POLL_S)
+            self.idle = item is None
+            if item is None:
+                return None
+            message = item[1]
+        if message["kind"] != "tick":
+            self._take(message, apply)
+            return None
+        if message["tick"] <= self.current:
+            return None
+        self.current = message["tick"]
+        return message
+
+    def _take(self, message: Message, apply: Apply) -> None:
+        if message["tick"] > self.current:
+            self.kept.append(message)
+        else:  # after its tick's barrier: still applied (an agent's own rows come back here too)
+            apply(message, False)
+
+    def apply_kept(self, upto: int, apply: Apply, waiting: set[str] | None = None,
+                   sender_of: Callable[[Message], str] | None = None) -> None:
+        """Apply the kept messages of ticks <= `upto` in arrival order; those of tick `upto` tick their sender
+        off `waiting`."""
+        keep = []
+        for message in self.kept:
+            if message["tick"] > upto:
+                keep.append(message)
+                continue
+            on_time = waiting is not None and message["tick"] == upto and sender_of(message) in waiting
+            if apply(message, on_time) and on_time:
+                waiting.discard(sender_of(message))
+        self.kept = keep
+
+    def barrier(self, tick: int, waiting: set[str], role: str, sender_of: Callable[[Message], str], apply: Apply,
+                *, slack: int = 0, until: float | None = None) -> set[str]:
+        """apply_kept(tick) then wait(tick): returns the senders still missing (empty when complete)."""
+        self.apply_kept(tick, apply, waiting, sender_of)
+        return self.wait(tick, waiting, role, sender_of, apply, slack=slack, until=until)
+
+    def wait(self, tick: int, waiting: set[str], role: str, sender_of: Callable[[Message], str], apply: Apply,
+             *, slack: int = 0, until: float | None = None) -> set[str]:
+        """Wait for a message of `tick` from every sender in `waiting` that is alive in `role` (see the module
+        docstring); `slack` = how many ticks ahead the world may be (1: this node's own answer is out)."""
+        deadline = time.monotonic() + self.deadline_s
+        while waiting and not self.stop.is_set():
+            now = time.monotonic()
+            if until is not None and now >= until:
+                return waiting
+            item = self.box.get(POLL_S if until is None else max(0.0, min(POLL_S, until - now)))
+            if item is None:
+                waiting &= set(self.membership.ids(role))
+                if waiting and until is None and time.monotonic() > deadline:
+                    log.warning("%s: tick %d: nothing from %s within %.1f s", self.name, tick, sorted(waiting),
+                                self.deadline_s)
+                    return self._missing(waiting)
+                continue
+            message = item[1]
+            if message["kind"] == "tick":
+                if message["tick"] > tick:
+                    self.next = message
+                    if message["tick"] > tick + slack:  # the world moved on without us
+                        return self._missing(waiting)
+                continue
+            if message["tick"] > tick:
+                self.kept.append(message)
+                continue
+            on_time = message["tick"] == tick and sender_of(message) in waiting
+            if not apply(message, on_time):
+                continue
+            if on_time:
+                waiting.discard(sender_of(message))
+            elif message["tick"] < tick:
+                self.late += 1
+        return waiting
+
+    def _missing(self, waiting: set[str]) -> set[str]:
+        self.missed += 1
+        self.unheard |= waiting
+        return waiting
