@@ -22,6 +22,7 @@ def test_the_full_grid_is_the_declared_one():
     both = {s.name for s in runs if s.extra_evaluation_starts == ("track",)}
     assert both == {s.name for s in runs if s.name.startswith(("text_", "figures_a"))}
     assert study.REPRODUCTION_ARM in study.ARMS and study.ARMS["figures_independent"].agents == (4, 8)
+    assert [a.name for a in study.ARMS.values() if a.post_hoc] == ["figures_cert2_boundary"]
     costs = [s.estimated_s() for s in runs]
     assert costs == sorted(costs, reverse=True)
     assert study.estimate_study_wall_s(study.FULL, 2) < 120 * 60  # the budget on 2 cores
@@ -31,7 +32,8 @@ def test_every_arm_is_a_config_file_that_run_accepts():
     expected = {"text": (0.8, "coordinator", 0.17, True, "all"), "figures": (0.2, "coordinator", 0.17, True, "all"),
                 "figures_independent": (0.2, "independent", 0.17, True, "all"),
                 "figures_cert2": (0.2, "coordinator", 0.12, False, "all"),
-                "figures_local": (0.2, "coordinator", 0.17, True, "avoiding")}
+                "figures_local": (0.2, "coordinator", 0.17, True, "avoiding"),
+                "figures_cert2_boundary": (0.2, "coordinator", 0.12, True, "all")}
     assert set(expected) == set(study.ARMS)
     for name, (epsilon, aggregation, radius, boundary, scope) in expected.items():
         cfg = load_config(str(study.arm_file(name)), {})
@@ -95,3 +97,19 @@ def test_quick_study_resumes_without_training_again(quick_study):
     second = json.loads((out / "results.json").read_text())
     assert second["reused_runs"] == sorted(s.name for s in study.plan(study.QUICK))
     assert second["arms"] == first["arms"]
+
+
+def test_the_results_page_gives_every_claim_a_verdict(quick_study, tmp_path):
+    out, results = quick_study
+    page = tmp_path / "results.md"
+    result = CliRunner().invoke(cli, ["experiment", "report", "--results", str(out / "results.json"),
+                                      "--out", str(page)])
+    assert result.exit_code == 0, result.output
+    text = page.read_text()
+    assert "QUICK RUN" in text and "(post hoc)" in text
+    verdicts = [line for line in text.splitlines() if line.startswith("| Table 2, ") or line.startswith("| convergence")
+                or line.startswith("| Fig. 9") or line.startswith("| Q-RTS over") or line.startswith("| 8-agent Table 2")]
+    assert len(verdicts) == 3 + 3 + 3 + 1 + 2 + 1
+    assert all("**met**" in line or "**not met**" in line for line in verdicts)
+    for figure in ("study_readings.png", "study_table2.png"):
+        assert (tmp_path / "figures" / figure).read_bytes()[:8] == PNG_MAGIC

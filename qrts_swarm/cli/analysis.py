@@ -103,21 +103,31 @@ def experiment_study(quick, out, jobs, dry_run, quiet) -> None:
     _print_results(results, ("reproduction_arm", "srp_final", "convergence_iteration", "sharing_speedup"), out_dir)
 
 
-def _load_results(results_file: str) -> dict[str, Any]:
+def _load_results(results_file: str, flag: str = "--results") -> dict[str, Any]:
     """A results.json of `qrts-swarm experiment`, or one line naming what is wrong with the file."""
-    results = read_json(results_file, "--results")
+    results = read_json(results_file, flag)
     if not isinstance(results, dict) or results.get("schema") != ops.RESULTS_SCHEMA:
-        fail(f"--results {results_file}: not a results.json of `qrts-swarm experiment` (schema {ops.RESULTS_SCHEMA})")
+        fail(f"{flag} {results_file}: not a results.json of `qrts-swarm experiment` (schema {ops.RESULTS_SCHEMA}) "
+             f"nor of `experiment study` (schema {study.STUDY_SCHEMA})")
     return results
 
 
 @experiment.command("report")
 @click.option("--results", "results_file", type=click.Path(dir_okay=False), required=True,
-              help="results.json of an `experiment` run.")
+              help="results.json of `experiment study` (or of an `experiment` of the paper).")
+@click.option("--paper-run", "paper_run_file", type=click.Path(dir_okay=False), default=None,
+              help="With a study's results: an `experiment paper` results.json whose Figs. 6, 7 and 10 join the page.")
 @click.option("--out", type=click.Path(dir_okay=False), default="docs/results.md", show_default=True,
               help="Markdown page to write; its figures go to figures/ beside it.")
-def experiment_report(results_file, out) -> None:
+def experiment_report(results_file, paper_run_file, out) -> None:
     """Write the results page (and redraw its figures) from a results.json."""
+    results = read_json(results_file, "--results")
+    if isinstance(results, dict) and results.get("schema") == study.STUDY_SCHEMA:
+        from qrts_swarm.ops.analysis.study_report import write_study_report
+
+        paper_run = _load_results(paper_run_file, "--paper-run") if paper_run_file else None
+        click.echo(f"wrote {write_study_report(results, Path(out), paper_run=paper_run)}")
+        return
     from qrts_swarm.ops.analysis.report import write_report
 
     click.echo(f"wrote {write_report(_load_results(results_file), Path(out))}")

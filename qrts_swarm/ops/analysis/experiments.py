@@ -313,16 +313,13 @@ def run_experiments(names: list[str], out: Path, *, quick: bool = False, seed: i
     protocol = QUICK if quick else FULL
     runs = plan(names, protocol, seed)
     start = time.perf_counter()
-    run_dir = out / "runs"
-    reused = {spec.name: done for spec in runs if (done := finished_run(run_dir, spec)) is not None}
-    fresh = _run_pool([spec for spec in runs if spec.name not in reused], jobs, progress, run_dir)
-    run_results = {spec.name: reused.get(spec.name) or fresh[spec.name] for spec in runs}
+    run_results, reused = run_resumable(runs, out / "runs", jobs, progress)
     wall_s = time.perf_counter() - start
 
     experiments = list(EXPERIMENTS) if ALL in names else names
     results = assemble(run_results, experiments, protocol, quick=quick, seed=seed, jobs=jobs, wall_s=wall_s,
                        command=command)
-    results["reused_runs"] = sorted(reused)  # finished by an earlier, interrupted invocation: not in wall_s
+    results["reused_runs"] = reused  # finished by an earlier, interrupted invocation: not in wall_s
     out.mkdir(parents=True, exist_ok=True)
     figures.write_figures(results, out)
     rundir.write_json(out / "results.json", results)
@@ -341,6 +338,15 @@ def finished_run(run_dir: Path, spec: RunSpec) -> dict[str, Any] | None:
     if not isinstance(saved, dict) or saved.get("version") != __version__ or saved.get("spec") != as_saved:
         return None
     return saved
+
+
+def run_resumable(runs: list[RunSpec], run_dir: Path, jobs: int, progress: bool
+                  ) -> tuple[dict[str, dict[str, Any]], list[str]]:
+    """Every run's result, in `runs` order: those an earlier invocation finished (<run_dir>/<name>.json) read
+    back, the others run in `jobs` workers. Returns (results by name, the names read back)."""
+    reused = {spec.name: done for spec in runs if (done := finished_run(run_dir, spec)) is not None}
+    fresh = _run_pool([spec for spec in runs if spec.name not in reused], jobs, progress, run_dir)
+    return {spec.name: reused.get(spec.name) or fresh[spec.name] for spec in runs}, sorted(reused)
 
 
 def _run_pool(runs: list[RunSpec], jobs: int, progress: bool, run_dir: Path | None = None) -> dict[str, dict[str, Any]]:

@@ -428,7 +428,8 @@ def write_study_figures(results: dict[str, Any], out: Path) -> list[Path]:
     draw = {"readings": lambda: _study_mcr(results, ["text", "figures"], (1, 4, 8), "the two readings of epsilon"),
             "sharing": lambda: _study_mcr(results, ["figures", "figures_independent"], (4, 8),
                                           "Q-RTS against independent learners (figures' reading)", single="figures"),
-            "certificates": lambda: _study_mcr(results, ["figures", "figures_cert2", "figures_local"], (4, 8),
+            "certificates": lambda: _study_mcr(results, ["figures", "figures_cert2", "figures_local",
+                                                         "figures_cert2_boundary"], (4, 8),
                                                "the certificate arms (figures' reading)"),
             "srp": lambda: _study_srp(results), "table2": lambda: _study_table2(results)}
     written = []
@@ -455,6 +456,8 @@ def _study_mcr(results, arms: list[str], agents: tuple[int, ...], title: str, si
             runs = _seed_runs(results, single, 1)
             _band(ax, runs[0]["mcr_iteration"], [r["mcr_smoothed"] for r in runs], "1 agent", color="0.55")
         for arm in arms:
+            if str(n) not in results["arms"].get(arm, {}).get("convergence_iteration", {}):
+                continue  # an arm run at other swarm sizes only
             runs = _seed_runs(results, arm, n)
             median = results["arms"][arm]["convergence_iteration"][str(n)]["median"]
             color = _band(ax, runs[0]["mcr_iteration"], [r["mcr_smoothed"] for r in runs],
@@ -462,7 +465,8 @@ def _study_mcr(results, arms: list[str], agents: tuple[int, ...], title: str, si
             if median is not None:
                 ax.axvline(median, color=color, ls="--", lw=0.8)
         ax.set_title(f"{n} agent{'s' * (n > 1)}", fontsize=10)
-        ax.set_xlabel("iteration")
+        ax.set_xscale("log")  # convergence comes within the first tenth of the run: a log axis shows it
+        ax.set_xlabel("iteration (log scale)")
         ax.set_ylabel(f"MCR (movmean, k = {runs[0]['mcr_window']:,})")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from qrts_swarm.engine import rundir
-from qrts_swarm.ops.analysis.experiments import JOBS, PAPER, RunSpec, _run_pool, estimate_wall_s, finished_run
+from qrts_swarm.ops.analysis.experiments import JOBS, PAPER, RunSpec, estimate_wall_s, run_resumable
 
 STUDY_SCHEMA = "qrts-swarm/study/1"
 REPRODUCTION_ARM = "figures"
@@ -59,6 +59,7 @@ class Arm:
     summary: str
     agents: tuple[int, ...]
     both_starts: bool = False  # Table 2 also from poses inside the track
+    post_hoc: str = ""  # why an arm was added after the study's data: reported as a diagnostic, not a verdict
 
     @property
     def changes(self) -> dict[str, Any]:
@@ -76,6 +77,10 @@ ARMS: dict[str, Arm] = {a.name: a for a in [
     Arm("figures_independent", "figures' reading, independent learners (no swarm table)", (4, 8)),
     Arm("figures_cert2", "figures' reading, MATLAB certificate2 defaults (0.12 m, 0.03 m, d = 7, no boundary)", (4, 8)),
     Arm("figures_local", "figures' reading, the certificate only on robots in collision avoidance", (4, 8)),
+    Arm("figures_cert2_boundary", "figures_cert2 with the arena boundary rows kept", (8,),
+        post_hoc="added after the data: both certificate arms drop the boundary rows for most robots, and their "
+                 "robots spent ~25-35 % of robot-ticks outside the arena; this arm separates the certificate's "
+                 "parameters from the boundary"),
 ]}
 
 
@@ -113,13 +118,10 @@ def run_study(out: Path, *, quick: bool = False, jobs: int = JOBS, progress: boo
     protocol = QUICK if quick else FULL
     runs = plan(protocol)
     start = time.perf_counter()
-    run_dir = out / "runs"
-    reused = {spec.name: done for spec in runs if (done := finished_run(run_dir, spec)) is not None}
-    fresh = _run_pool([spec for spec in runs if spec.name not in reused], jobs, progress, run_dir)
-    run_results = {spec.name: reused.get(spec.name) or fresh[spec.name] for spec in runs}
+    run_results, reused = run_resumable(runs, out / "runs", jobs, progress)
     results = assemble(run_results, protocol, quick=quick, jobs=jobs, wall_s=time.perf_counter() - start,
                        command=command)
-    results["reused_runs"] = sorted(reused)
+    results["reused_runs"] = reused
     out.mkdir(parents=True, exist_ok=True)
     figures.write_study_figures(results, out)
     rundir.write_json(out / "results.json", results)
@@ -165,10 +167,10 @@ def _convergence(values: list[int | None], agents: int) -> dict[str, Any]:
 
 
 def summarize_arm(arm: Arm, runs_by_agents: dict[int, list[dict[str, Any]]], seeds: tuple[int, ...]) -> dict[str, Any]:
-    summary: dict[str, Any] = {"summary": arm.summary, "config": arm.changes, "config_file": f"qrts_swarm/data/arms/{arm.name}.json",
+    summary: dict[str, Any] = {"summary": arm.summary, "post_hoc": arm.post_hoc, "config": arm.changes, "config_file": f"qrts_swarm/data/arms/{arm.name}.json",
                                "seeds": list(seeds), "agents": list(arm.agents)}
     for key in ("srp_final", "srp_final_track", "convergence_iteration", "convergence_iteration_settled",
-                "srp_train", "mcr_final", "avoidance_share"):
+                "srp_train", "mcr_final", "avoidance_share", "outside_arena_share"):
         summary[key] = {}
     for n, runs in runs_by_agents.items():
         k = str(n)
@@ -180,6 +182,7 @@ def summarize_arm(arm: Arm, runs_by_agents: dict[int, list[dict[str, Any]]], see
         summary["srp_train"][k] = _spread([r["srp_train"] for r in runs])
         summary["mcr_final"][k] = _spread([r["mcr_final"] for r in runs])
         summary["avoidance_share"][k] = _spread([r["avoidance_share"] for r in runs])
+        summary["outside_arena_share"][k] = _spread([r["violations"]["boundary"] / (r["ticks"] * n) for r in runs])
     if not arm.both_starts:
         del summary["srp_final_track"]
     return summary
