@@ -273,3 +273,24 @@ def test_sigint_to_run_stops_everything_and_writes_the_run_directory(tmp_path):
     assert 100 <= summary["iterations"] < 100_000
     tables = np.load(out / "tables.npz")
     assert tables["q_local"].shape[0] == 3 and np.abs(tables["q"]).max() > 0
+
+
+def test_a_bus_run_records_the_same_poses_as_its_in_process_twin(tmp_path):
+    from qrts_swarm.engine.run import POSE_EVERY
+    cfg = Config(agents=3, episodes=2, iterations=155, aggregation="coordinator", seed=4)
+    out = tmp_path / "bus"
+    try:
+        done = subprocess.run(cli("run", "--engine", "bus", "--agents", "3", "--episodes", "2", "--iterations", "155",
+                                  "--seed", "4", "--out", str(out), "--quiet"), capture_output=True, timeout=80)
+        assert done.returncode == 0, done.stdout.decode()[-2000:] + done.stderr.decode()[-2000:]
+    finally:
+        kill_everything(str(out))
+    reference = train(cfg, pose_every=POSE_EVERY)
+    twin = tmp_path / "twin.npz"
+    rundir.write_poses(twin, reference.pose_samples, POSE_EVERY, reference.avoiding)
+    poses, every, avoiding = rundir.load_poses(out / "poses.npz")
+    expected = rundir.load_poses(twin)
+    assert every == POSE_EVERY and poses.shape == (31, 3, 3)  # ticks 0, 10, ..., 300 of 310
+    np.testing.assert_array_equal(poses, expected[0])
+    np.testing.assert_array_equal(avoiding, expected[2])
+    assert (out / "trajectories.png").stat().st_size > 0  # `run` draws it for a bus run too

@@ -153,3 +153,33 @@ def test_a_corrupt_world_snapshot_is_one_warning_and_a_fresh_start(tmp_path, cap
         assert world_node._load_snapshot(tmp_path, "run1", world_node._Record(100)) is None
     if content != b"[1, 2]":  # a JSON list is not a snapshot of this run: ignored like another run's
         assert len(caplog.records) == 1 and "cannot resume from" in caplog.text and str(snapshot) in caplog.text
+
+
+def test_the_world_record_keeps_logarithmically_many_chunks_and_resumes_from_them(tmp_path):
+    from qrts_swarm.nodes import world as world_node
+    world, _ = _world_state()
+    every, ticks = 50, 3000
+    record = world_node._Record(ticks)
+    for i in range(3):
+        record.join(f"a{i}", i, 0)
+    rng = np.random.default_rng(2)
+    counts = []
+    for tick in range(ticks):
+        record.reward(tick, 0, float(rng.normal()))
+        record.observe(tick, np.arange(3), rng.random(3) < 0.5, rng.random(3) < 0.1, rng.normal(size=(3, 3)))
+        if (tick + 1) % every == 0:
+            world_node._save_snapshot(tmp_path, "run1", record, max(0, tick + 1 - every), tick + 1, 0, tick + 1,
+                                      _robots(world, np.random.default_rng(1), {"a0": 0, "a1": 1, "a2": 2},
+                                              ["a0", "a1", "a2"], np.array([2, 0, 1])))
+            counts.append(len(world_node._chunks(world_node.snapshot_dir(tmp_path))))
+    assert max(counts) <= int(np.log2(ticks // every)) + 1 and counts[-1] == bin(ticks // every).count("1")
+    fresh = world_node._Record(ticks)
+    assert world_node._load_snapshot(tmp_path, "run1", fresh)["tick"] == ticks
+    for name in ("rewards", "inside", "avoiding", "present", "poses"):
+        np.testing.assert_array_equal(getattr(fresh, name), getattr(record, name)[:ticks] if name != "poses"
+                                      else record.poses, err_msg=name)
+    world_node._merge_chunks(world_node.snapshot_dir(tmp_path), record, ticks)
+    assert len(world_node._chunks(world_node.snapshot_dir(tmp_path))) == 1
+    merged = world_node._Record(ticks)
+    world_node._load_snapshot(tmp_path, "run1", merged)
+    np.testing.assert_array_equal(merged.rewards, fresh.rewards)

@@ -59,9 +59,11 @@ def write_run(cfg: Config, out: Path, run_id: str, endpoint: str, tables: dict[s
     ticks = int(meta["ticks"])
     columns = [ids.index(a) for a in meta["robot_ids"]]
     rewards, inside, avoiding = _per_agent(arrays, ticks, len(ids), columns)
+    pose_samples, pose_every = _poses_by_agent(arrays, len(ids), columns)
     result = TrainResult(config=cfg, q_local=q_local, q_swarm=q_swarm, rewards=rewards, inside=inside,
                          avoiding=avoiding, violations=meta.get("violations", {}),
-                         certificate=meta.get("certificate", {}), wall_s=meta.get("wall_s", wall_s), ticks=ticks)
+                         certificate=meta.get("certificate", {}), wall_s=meta.get("wall_s", wall_s), ticks=ticks,
+                         pose_samples=pose_samples, pose_every=pose_every)
     summary = summarize(result, run_id=run_id, engine="bus", members=meta["members"], bus=_bus_stats(out),
                         faults=faults)
     summary.update(interrupted=interrupted, launcher_wall_s=round(wall_s, 3), endpoint=endpoint, agent_ids=ids, table_source=table_source,
@@ -69,6 +71,17 @@ def write_run(cfg: Config, out: Path, run_id: str, endpoint: str, tables: dict[s
                    late_ticks=meta.get("late_ticks", 0), deadline_misses=meta.get("deadline_misses", 0))
     write_results(out, result, summary)
     return summary
+
+
+def _poses_by_agent(arrays: dict[str, np.ndarray], n: int, columns: list[int]) -> tuple[np.ndarray | None, int]:
+    """The world's pose samples (P, 3, robots) as (P, 3, agents) float32, NaN where an agent had no robot,
+    and their interval; (None, 0) for a record without poses."""
+    if "poses" not in arrays:
+        return None, 0
+    poses = np.full(arrays["poses"].shape[:2] + (n,), np.nan, dtype=np.float32)
+    for robot, column in enumerate(columns):
+        poses[:, :, column] = arrays["poses"][:, :, robot]
+    return poses, int(arrays["pose_every"])
 
 
 def _per_agent(arrays: dict[str, np.ndarray], ticks: int, n: int, columns: list[int]):

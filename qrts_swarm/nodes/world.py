@@ -9,7 +9,8 @@ fixed 30 Hz; an action that misses its tick applies on the next one (the tick co
 A new agent token joins the lockstep SETTLE_S later (its subscriptions have reached every node by
 then), on a robot added at a random free pose (or its old robot if it rejoins).
 Snapshots: every --snapshot-every ticks the world writes <out>/world/record-<from>.npz (the record
-rows since the last snapshot) and then, atomically, <out>/world/snapshot.json (tick, episode, poses,
+rows since the last snapshot; equal neighbours are merged, so a run keeps O(log ticks) of them, and one
+when it ends) and then, atomically, <out>/world/snapshot.json (tick, episode, poses,
 rng state, robots, members, counters). A world started on a run directory holding a snapshot of the
 same run resumes from it: poses and tick of the snapshot, record rows up to it.
 """
@@ -28,11 +29,12 @@ import numpy as np
 from qrts_swarm.bus import Bus, Inbox, Membership, SessionOptions, keys
 from qrts_swarm.core.config import Config
 from qrts_swarm.core.dynamics import Violations
+from qrts_swarm.core.qrts import MEMBER_CAPACITY
 from qrts_swarm.core.state import STRAIGHT
 from qrts_swarm.core.streams import world_rng
 from qrts_swarm.core.world import World
 from qrts_swarm.engine import rundir
-from qrts_swarm.core.qrts import MEMBER_CAPACITY
+from qrts_swarm.engine.run import POSE_EVERY
 from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S, Lockstep
 from qrts_swarm.nodes.run_config import CONFIG_REQUEST, agent_index, config_as_data, run_q_bound
 from qrts_swarm.nodes.runtime import NodeRuntime
@@ -44,6 +46,7 @@ START_TIMEOUT_S = 60.0
 SNAPSHOT_EVERY = 500
 SNAPSHOT_SCHEMA = "qrts-swarm/world-snapshot/2"
 SNAPSHOT_FILE = "snapshot.json"
+TICK_ARRAYS = ("rewards", "inside", "avoiding", "present")  # the record's per-tick, per-robot arrays
 
 
 def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
@@ -92,7 +95,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             bus.put(tick_key, "tick", **fields)
             until = clock_start + (tick + 1) * period if cfg.clock == "realtime" else None
             _collect_acts(acts_barrier, tick, swarm.members, swarm.robots, swarm.last_actions, record, node, until)
-            record.observe(tick, idx, obs.inside[idx], obs.nearby[idx])
+            record.observe(tick, idx, obs.inside[idx], obs.nearby[idx], obs.poses)
             obs, tick = world.step(swarm.last_actions), tick + 1
             if node.metrics_due():  # recent_mcr() then averages the rewards since the last metrics
                 node.publish_metrics(tick, episode=episode, members=len(swarm.members), mcr=record.recent_mcr(),
@@ -100,6 +103,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
         record.finish(tick)
         if out is not None:
             record.write(out, tick, world, time.monotonic() - clock_start)
+            _merge_chunks(snapshot_dir(out), record, snapshot_from)
         node.publish_metrics(tick, done=1, mcr=record.recent_mcr())
         log.info("world: %d ticks, %d late, %d deadline misses", tick, record.late_ticks, record.deadline_misses)
     finally:
@@ -185,10 +189,8 @@ def snapshot_dir(out: Path) -> Path:
 def _save_snapshot(out, run_id, record, since, tick, episode, iteration, swarm: _Robots) -> None:
     """The record rows [since, tick) as a chunk, then the state (atomically, naming the chunks it needs)."""
     folder = snapshot_dir(out)
-    buf = io.BytesIO()
-    np.savez(buf, rewards=record.rewards[since:tick], inside=record.inside[since:tick],
-             avoiding=record.avoiding[since:tick], present=record.present[since:tick])
-    rundir.atomic_write_bytes(folder / f"record-{since}.npz", buf.getvalue())
+    _write_chunk(folder / f"record-{since}.npz", record.chunk(since, tick))
+    _compact(folder, record, tick)
     state = {"schema": SNAPSHOT_SCHEMA, "run_id": run_id, "tick": tick, "episode": episode, "iteration": iteration,
              "poses": swarm.world.poses.tolist(), "rng": swarm.world.rng.bit_generator.state,
              "join_rng": swarm.join_rng.bit_generator.state, "violations": swarm.world.violations.to_dict(),
@@ -198,6 +200,40 @@ def _save_snapshot(out, run_id, record, since, tick, episode, iteration, swarm: 
                                                                      record.deadline_misses]}
     # JSON, not pickle: loading a run directory must never run code from it (floats round-trip exactly)
     rundir.atomic_write_bytes(folder / SNAPSHOT_FILE, json.dumps(state).encode())
+
+
+def _write_chunk(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    rundir.atomic_write_bytes(path, buf.getvalue())
+
+
+def _chunks(folder: Path) -> list[tuple[int, Path]]:
+    """(first tick, path) of every record chunk, in tick order."""
+    return sorted((int(p.stem.split("-")[1]), p) for p in folder.glob("record-*.npz"))
+
+
+def _merge_chunks(folder: Path, record: "_Record", tick: int) -> None:
+    """At the end of the run: every chunk before the last snapshot as one file (the snapshot still resumes)."""
+    chunks = _chunks(folder)
+    if len(chunks) > 1:
+        _write_chunk(chunks[0][1], record.chunk(chunks[0][0], tick))
+        for _, path in chunks[1:]:
+            path.unlink()
+
+
+def _compact(folder: Path, record: "_Record", tick: int) -> None:
+    """Merge the two newest chunks while they cover equally many ticks (a binary counter), so a run of T ticks
+    keeps at most log2(T / snapshot_every) + 1 chunks. The merged file replaces the older one atomically,
+    then the newer is removed: a crash between the two leaves overlapping chunks of equal rows."""
+    chunks = _chunks(folder)
+    while len(chunks) >= 2:
+        (older, older_path), (newer, newer_path) = chunks[-2], chunks[-1]
+        if newer - older != tick - newer:
+            return
+        _write_chunk(older_path, record.chunk(older, tick))
+        newer_path.unlink()
+        chunks = chunks[:-1]
 
 
 def _load_snapshot(out: Path, run_id: str, record: "_Record") -> dict | None:
@@ -214,16 +250,11 @@ def _load_snapshot(out: Path, run_id: str, record: "_Record") -> dict | None:
         state["violations"] = Violations(**state["violations"])
         for name in ("rng", "join_rng"):  # a malformed state fails here, not mid-resume
             world_rng(0).bit_generator.state = state[name]
-        for chunk in sorted(snapshot_dir(out).glob("record-*.npz"), key=lambda p: int(p.stem.split("-")[1])):
-            since = int(chunk.stem.split("-")[1])
+        for since, chunk in _chunks(snapshot_dir(out)):
             if since >= state["tick"]:
                 continue
             with np.load(chunk, allow_pickle=False) as data:
-                width = data["rewards"].shape[1]
-                record._fit(width - 1)
-                rows = slice(since, since + data["rewards"].shape[0])
-                for name in ("rewards", "inside", "avoiding", "present"):
-                    getattr(record, name)[rows, :width] = data[name]
+                record.put_chunk(since, data)
         members, robot_ids = list(state["members"]), {int(robot): str(agent) for robot, agent in state["robot_ids"]}
         late_ticks, late_acts, deadline_misses = (int(v) for v in state["late"])
     except (OSError, ValueError, KeyError, TypeError, EOFError) as exc:
@@ -285,6 +316,8 @@ class _Record:
         self.inside = np.zeros((ticks, MEMBER_CAPACITY), dtype=bool)
         self.avoiding = np.zeros((ticks, MEMBER_CAPACITY), dtype=bool)
         self.present = np.zeros((ticks, MEMBER_CAPACITY), dtype=bool)
+        # every robot's pose every POSE_EVERY-th tick, float32, as the in-process engine samples them
+        self.poses = np.full((-(-ticks // POSE_EVERY), 3, MEMBER_CAPACITY), np.nan, dtype=np.float32)
         self.robot_ids: dict[int, str] = {}
         self.members: list[dict] = []
         self.late_ticks = self.late_acts = self.deadline_misses = 0
@@ -296,6 +329,21 @@ class _Record:
             self.rewards = np.hstack((self.rewards, np.full((self.ticks, grow), np.nan)))
             for name in ("inside", "avoiding", "present"):
                 setattr(self, name, np.hstack((getattr(self, name), np.zeros((self.ticks, grow), dtype=bool))))
+            self.poses = np.concatenate((self.poses, np.full_like(self.poses[:, :, :grow], np.nan)), axis=2)
+
+    def chunk(self, since: int, until: int) -> dict[str, np.ndarray]:
+        """The rows of ticks [since, until): per-tick arrays, and the pose samples taken in those ticks."""
+        first, last = -(-since // POSE_EVERY), -(-until // POSE_EVERY)
+        return {**{name: getattr(self, name)[since:until] for name in TICK_ARRAYS}, "poses": self.poses[first:last]}
+
+    def put_chunk(self, since: int, data) -> None:
+        """Rows of a chunk written by chunk(since, ...) back in place (resume)."""
+        width = data["rewards"].shape[1]
+        self._fit(width - 1)
+        for name in TICK_ARRAYS:
+            getattr(self, name)[since:since + data[name].shape[0], :width] = data[name]
+        first = -(-since // POSE_EVERY)
+        self.poses[first:first + data["poses"].shape[0], :, :width] = data["poses"]
 
     def join(self, agent: str, robot: int, tick: int) -> None:
         self._fit(robot)
@@ -317,10 +365,14 @@ class _Record:
             self.rewards[tick, robot] = value
             self._recent.append(value)
 
-    def observe(self, tick: int, idx: np.ndarray, inside: np.ndarray, nearby: np.ndarray) -> None:
+    def observe(self, tick: int, idx: np.ndarray, inside: np.ndarray, nearby: np.ndarray, poses: np.ndarray) -> None:
+        """The members' (idx) flags of this tick; poses (3, N) of every robot, kept every POSE_EVERY-th tick."""
         self.present[tick, idx] = True
         self.inside[tick, idx] = inside
         self.avoiding[tick, idx] = nearby
+        if tick % POSE_EVERY == 0:
+            self._fit(poses.shape[1] - 1)
+            self.poses[tick // POSE_EVERY, :, :poses.shape[1]] = poses
 
     def recent_mcr(self) -> float | None:
         value = float(np.mean(self._recent)) if self._recent else None
@@ -330,8 +382,8 @@ class _Record:
     def write(self, out: Path, ticks: int, world: World, wall_s: float) -> None:
         n = len(self.robot_ids)
         buf = io.BytesIO()
-        np.savez(buf, rewards=self.rewards[:ticks, :n], inside=self.inside[:ticks, :n],
-                 avoiding=self.avoiding[:ticks, :n], present=self.present[:ticks, :n])
+        np.savez(buf, **{name: array[..., :n] for name, array in self.chunk(0, ticks).items()},
+                 pose_every=np.int64(POSE_EVERY))
         rundir.atomic_write_bytes(out / "world.npz", buf.getvalue())
         rundir.write_json(out / "world.json", {
             "ticks": ticks, "wall_s": round(wall_s, 3), "robot_ids": [self.robot_ids[i] for i in range(n)],
