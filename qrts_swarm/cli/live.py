@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import json
 import sys
+from pathlib import Path
 from typing import Any
 
 import click
@@ -141,6 +142,38 @@ def monitor(run, as_json, once, interval, session_options) -> None:
         pass
     finally:
         views.close()
+
+
+@click.command()
+@click.option("--run", "run", required=True, help="Run directory of a live run (its run.json names the endpoint and track).")
+@click.option("--frames", "frames_dir", type=click.Path(file_okay=False), default=None,
+              help="Headless: write frame-NNNN.png and frames.json (what each frame shows) into this folder.")
+@click.option("--gif", type=click.Path(dir_okay=False), default=None, help="Headless: write the frames as one GIF.")
+@click.option("--seconds", type=click.FloatRange(0.5, 86400), default=10.0, show_default=True,
+              help="Headless: how long to record.")
+@click.option("--interval", type=click.FloatRange(0.05, 10), default=0.25, show_default=True,
+              help="Seconds between frames.")
+@bus_options
+def view(run, frames_dir, gif, seconds, interval, session_options) -> None:
+    """The live arena of a run: every robot, its id, heading and state (learning, avoiding, holding, gone)."""
+    from qrts_swarm.ops.live import view as ops
+
+    if gif and Path(gif).suffix.lower() != ".gif":
+        fail(f"--gif {gif}: name a .gif file")
+    try:
+        if frames_dir or gif:
+            states = _ops_call(lambda: ops.record(run, seconds, frames_dir=Path(frames_dir) if frames_dir else None,
+                                                  gif=Path(gif) if gif else None, interval=interval,
+                                                  options=session_options))
+            ticks = [s["tick"] for s in states if s["tick"] is not None]
+            click.echo(f"{len(states)} frames, ticks {ticks[0] if ticks else '-'} to {ticks[-1] if ticks else '-'}"
+                       + (f", {frames_dir}" if frames_dir else "") + (f", {gif}" if gif else ""))
+        else:
+            _ops_call(lambda: ops.show(run, interval, session_options))
+    except ops.ViewError as exc:
+        fail(str(exc))
+    except KeyboardInterrupt:
+        pass
 
 
 fault = _live_group("fault", """Inject and heal faults in a live run: drop, delay, partition, heal, kill, stop, cont, chaos.

@@ -35,6 +35,7 @@ COMMANDS = {
     "ctl": "qrts_swarm.cli.live:ctl",
     "monitor": "qrts_swarm.cli.live:monitor",
     "fault": "qrts_swarm.cli.live:fault",
+    "view": "qrts_swarm.cli.live:view",
     "experiment": "qrts_swarm.cli.analysis:experiment",
     "render": "qrts_swarm.cli.analysis:render",
     "bench": "qrts_swarm.cli.bench:bench",

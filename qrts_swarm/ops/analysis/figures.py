@@ -20,7 +20,7 @@ from __future__ import annotations
 import io
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from matplotlib.axes import Axes
@@ -202,12 +202,6 @@ def trajectories_png(data: RunData, out: Path) -> Path:
 
 def trajectories_gif(data: RunData, out: Path, frames: int = GIF_FRAMES, fps: int = GIF_FPS) -> Path:
     """An animation of the last episode: robots with their recent tails, red while avoiding."""
-    try:
-        import PIL  # noqa: F401  (matplotlib's PillowWriter needs it)
-    except ImportError:
-        raise RenderError("--gif needs pillow, which is not installed: pip install pillow") from None
-    from matplotlib.animation import FuncAnimation, PillowWriter
-
     poses, every, avoiding = data.poses()
     episode = np.arange(len(poses)) * every // data.iterations
     in_last = np.flatnonzero(episode == episode.max())
@@ -215,15 +209,25 @@ def trajectories_gif(data: RunData, out: Path, frames: int = GIF_FRAMES, fps: in
     fig = new_figure()
     start = in_last[0]
 
-    def frame(k: int):
+    def frame(k: int) -> None:
         index = picks[k]
         tail = poses[max(start, index - TAIL_SAMPLES):index + 1].astype(np.float64)
         tick = index * every
         draw_frame(fig, data.track, data.arena, poses[index].astype(np.float64), avoiding[index],
                    title=f"{data.run_id}: tick {tick:,} (episode {episode[index] + 1})", tails=tail)
-        return []
 
-    animation = FuncAnimation(fig, frame, frames=len(picks), blit=False)
+    return save_gif(fig, frame, len(picks), out, fps)
+
+
+def save_gif(fig: Figure, draw: Callable[[int], None], frames: int, out: Path, fps: int) -> Path:
+    """Animate `fig` through draw(k), k = 0 .. frames - 1, into a GIF at `out`, atomically (needs pillow)."""
+    try:
+        import PIL  # noqa: F401  (matplotlib's PillowWriter needs it)
+    except ImportError:
+        raise RenderError("--gif needs pillow, which is not installed: pip install pillow") from None
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    animation = FuncAnimation(fig, lambda k: draw(k) or [], frames=frames, blit=False)
     tmp = out.with_name(f".{out.name}.tmp.gif")  # PillowWriter writes a path: write aside, then rename
     try:
         animation.save(str(tmp), writer=PillowWriter(fps=fps))

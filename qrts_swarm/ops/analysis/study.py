@@ -119,13 +119,28 @@ def run_study(out: Path, *, quick: bool = False, jobs: int = JOBS, progress: boo
     runs = plan(protocol)
     start = time.perf_counter()
     run_results, reused = run_resumable(runs, out / "runs", jobs, progress)
-    results = assemble(run_results, protocol, quick=quick, jobs=jobs, wall_s=time.perf_counter() - start,
-                       command=command)
+    wall_s = time.perf_counter() - start
+    results = assemble(run_results, protocol, quick=quick, jobs=jobs, wall_s=wall_s, command=command)
     results["reused_runs"] = reused
+    results["invocations"] = _log_invocation(out / "invocations.json", command, wall_s,
+                                             sorted(set(run_results) - set(reused)))
     out.mkdir(parents=True, exist_ok=True)
     figures.write_study_figures(results, out)
     rundir.write_json(out / "results.json", results)
     return results
+
+
+def _log_invocation(path: Path, command: str, wall_s: float, ran: list[str]) -> list[dict[str, Any]]:
+    """Append this invocation (its command, wall time and the runs it trained) to <out>/invocations.json, so a
+    study resumed over several invocations keeps every wall time; returns the whole list."""
+    try:
+        log = json.loads(path.read_text())
+    except (OSError, ValueError):
+        log = []
+    if ran or not log:  # an invocation that only read finished runs back adds nothing to the wall time
+        log.append({"command": command, "wall_s": round(wall_s, 1), "runs": len(ran)})
+        rundir.write_json(path, log)
+    return log
 
 
 def estimate_study_wall_s(protocol: StudyProtocol, jobs: int) -> float:

@@ -81,9 +81,10 @@ def render_study(results: dict[str, Any], figures: str, paper_run: dict[str, Any
         f"({iterations:,} iterations, half the paper's 1M) at step delay D = 1, over {seeds} training seeds "
         f"({', '.join(map(str, protocol['seeds']))}); Table 2 is {protocol['evaluation_episodes']} greedy episodes per "
         f"seed and start ({protocol['evaluation_episodes'] * seeds} per configuration)",
-        f"- wall time of the last invocation: {results['wall_s'] / 60:,.1f} min with {results['jobs']} worker(s)"
-        + (f", which reused {len(results['reused_runs'])} runs finished by an earlier one" if results.get("reused_runs") else "")
-        + f"; every run together: {results['cpu_s'] / 60:,.0f} min of simulation; host `{results['host']}`",
+        "- wall time: " + "; ".join(f"{i['wall_s'] / 60:,.1f} min for {i['runs']} runs (`{i['command']}`)"
+                                    for i in results.get("invocations", [])) +
+        f", with {results['jobs']} worker(s); every run together: {results['cpu_s'] / 60:,.0f} min of simulation; "
+        f"host `{results['host']}`",
         f"- the reproduction arm is `{repro}`: {results['reproduction_why']}", ""]
 
     lines += _readings(results)
