@@ -119,9 +119,14 @@ class Inbox:
         except queue.Empty:
             return None
 
-    def drain(self) -> list[tuple[str, dict[str, Any]]]:
-        """Every message waiting now, without blocking."""
+    def drain(self, wait: float = 0.0) -> list[tuple[str, dict[str, Any]]]:
+        """Every message waiting now; if there is none, wait up to `wait` seconds for a first one."""
         items = []
+        if wait > 0 and not self._queue.qsize():
+            first = self.get(wait)
+            if first is None:
+                return items
+            items.append(first)
         while True:
             try:
                 items.append(self._queue.get_nowait())

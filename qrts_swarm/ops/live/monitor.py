@@ -49,10 +49,7 @@ class Monitor:
 
     def poll(self, timeout: float = 0.0) -> int:
         """Take in the metrics that arrived (waiting up to `timeout` for the first); returns how many."""
-        items = self.metrics.drain()
-        if not items and timeout > 0:
-            first = self.metrics.get(timeout)
-            items = ([first] if first else []) + self.metrics.drain()
+        items = self.metrics.drain(timeout)
         for _, message in items:
             ident = (message["role"], message["id"])
             if ident in self.latest and self.latest[ident]["time"] < message["time"]:

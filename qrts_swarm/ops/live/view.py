@@ -55,10 +55,7 @@ class ArenaView:
 
     def poll(self, timeout: float = 0.0) -> int:
         """Take in the ticks and metrics that arrived (waiting up to `timeout` for a tick); returns the ticks."""
-        items = self.ticks.drain()
-        if not items and timeout > 0:
-            first = self.ticks.get(timeout)
-            items = ([first] if first else []) + self.ticks.drain()
+        items = self.ticks.drain(timeout)
         for _, message in items:
             if self.latest is None or message["tick"] > self.latest["tick"] or message["tick"] < self.latest["tick"] - 1000:
                 self.latest = message  # the newest, or a restarted world's first (it counts from its snapshot)
