@@ -1,5 +1,5 @@
 """`qrts-swarm view`, headless, against a live bus run: the frames change and show what the monitor lists,
-and a kill and a spawn are visible within a second."""
+and a kill, a spawn and a partition are visible within a second."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ def test_view_frames_follow_a_live_run_through_a_kill_and_a_spawn(tmp_path):
     try:
         live.connect()
         live.wait_tick(50)
-        viewer = subprocess.Popen(cli("view", "--run", str(out), "--frames", str(frames), "--seconds", "9",
+        viewer = subprocess.Popen(cli("view", "--run", str(out), "--frames", str(frames), "--seconds", "11",
                                       "--interval", "0.2"), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         time.sleep(3.0)
         listed = {m["id"] for m in snapshot(str(out))["members"] if m["role"] == "agent" and m["alive"]}
@@ -31,6 +31,13 @@ def test_view_frames_follow_a_live_run_through_a_kill_and_a_spawn(tmp_path):
         while alive_at is None and viewer.poll() is None:
             if any(m["id"] == "a5" and m["alive"] for m in snapshot(str(out), listen_s=0.1)["members"]):
                 alive_at = time.time()  # its token, as a monitor sees it
+        time.sleep(1.0)
+        subprocess.run(cli("fault", "--run", str(out), "partition", "a0,a1", "a5"), check=True, capture_output=True,
+                       timeout=30)
+        partitioned_at = time.time()
+        time.sleep(1.5)
+        subprocess.run(cli("fault", "--run", str(out), "heal"), check=True, capture_output=True, timeout=30)
+        healed_at = time.time()
         output, _ = viewer.communicate(timeout=60)
         assert viewer.returncode == 0, output.decode()[-2000:]
     finally:
@@ -49,3 +56,7 @@ def test_view_frames_follow_a_live_run_through_a_kill_and_a_spawn(tmp_path):
     assert joined and joined[0] > gone[0], "the spawn never showed"
     assert states[gone[0]]["time"] - killed_at <= 1.0  # a kill is visible within a second
     assert alive_at is not None and states[joined[0]]["time"] - alive_at <= 1.0  # so is a spawn, from its token on
+    split = [s for s in states if s["partition"]]
+    assert split and split[0]["time"] - partitioned_at <= 1.0 and split[0]["partition"] == [["a0", "a1"], ["a5"]]
+    assert {r["id"]: r["group"] for r in split[0]["robots"] if r["group"] is not None} == {"a0": 0, "a1": 0, "a5": 1}
+    assert any(not s["partition"] and s["time"] - healed_at <= 1.0 for s in states if s["time"] > healed_at)

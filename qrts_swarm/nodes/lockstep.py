@@ -8,7 +8,9 @@ What a barrier waits for: every live sender's message of tick t (a sender whose 
 no longer waited for), or the deadline (the silent senders are counted in `missed` and kept in
 `unheard`), or a `tick` message newer than t + slack (the world moved on), or `until` (the world's
 realtime clock), or the node's stop. Messages of ticks not reached yet are kept aside and applied
-when their tick comes; messages of older ticks are applied at once and counted in `late`.
+when their tick comes (at most one per kind, sender and tick, and no further than `keep_ahead` ticks
+ahead: a flood of future or duplicate messages is dropped and counted in `dropped`, so memory stays
+bounded); messages of older ticks are applied at once and counted in `late`.
 `apply(message, on_time)` returns False for a message it refused (counted by the bus), which then
 ticks nobody off; `on_time` is True for the first message of tick t from a sender still waited for.
 """
@@ -26,6 +28,8 @@ log = logging.getLogger("qrts_swarm.nodes.lockstep")
 POLL_S = 0.02  # how long a barrier wait blocks before it re-checks liveliness and the deadline
 TICK_POLL_S = 0.25  # how long next_tick waits before it returns None (the loop's idle work runs then)
 DEFAULT_DEADLINE_S = 2.0  # lockstep: a silent live member is skipped after this long
+KEEP_AHEAD = 4  # ticks: a row message this far ahead of the node's tick can be legitimate (peers run ahead)
+MAX_KEPT = 10_000  # messages kept aside at most (a late joiner's rows before its first tick)
 
 Message = dict[str, Any]
 Apply = Callable[[Message, bool], bool]
@@ -48,11 +52,12 @@ class Lockstep:
     """Ticks in order and the per-tick barrier over one inbox (see the module docstring)."""
 
     def __init__(self, box: Inbox, membership: Membership, stop: threading.Event, deadline_s: float,
-                 world_starts: WorldStarts | None = None, name: str = "node"):
+                 world_starts: WorldStarts | None = None, name: str = "node", keep_ahead: int = KEEP_AHEAD):
         self.box, self.membership, self.stop, self.deadline_s = box, membership, stop, deadline_s
-        self.name = name
+        self.name, self.keep_ahead = name, keep_ahead
         self.current = -1  # the newest tick handed out by next_tick
-        self.kept: list[Message] = []  # messages of ticks not reached yet
+        self.kept: dict[tuple, Message] = {}  # messages of ticks not reached yet, by (kind, sender, tick)
+        self.dropped = 0  # messages too far ahead, or duplicates of a kept one
         self.next: Message | None = None  # a tick that arrived while waiting at a barrier
         self.late = self.missed = 0
         self.unheard: set[str] = set()  # senders whose message of some tick was missed
@@ -65,7 +70,7 @@ class Lockstep:
         message: applied if its tick is reached, else kept)."""
         if self._world_starts is not None and self._world_starts.count != self._starts_seen:
             self._starts_seen = self._world_starts.count  # a restarted world counts from its snapshot again
-            self.current, self.kept = -1, []
+            self.current, self.kept, self.next = -1, {}, None
         if self.next is not None:
             message, self.next = self.next, None
         else:
@@ -84,23 +89,29 @@ class Lockstep:
 
     def _take(self, message: Message, apply: Apply) -> None:
         if message["tick"] > self.current:
-            self.kept.append(message)
+            self._keep(message, self.current)
         else:  # after its tick's barrier: still applied (an agent's own rows come back here too)
             apply(message, False)
+
+    def _keep(self, message: Message, tick: int) -> None:
+        """Keep a message of a tick not reached; before the first tick (a late joiner) any tick is kept."""
+        key = (message["kind"], message.get("agent"), message["tick"])
+        too_far = tick >= 0 and message["tick"] > tick + self.keep_ahead
+        if too_far or key in self.kept or len(self.kept) >= MAX_KEPT:
+            self.dropped += 1
+            return
+        self.kept[key] = message
 
     def apply_kept(self, upto: int, apply: Apply, waiting: set[str] | None = None,
                    sender_of: Callable[[Message], str] | None = None) -> None:
         """Apply the kept messages of ticks <= `upto` in arrival order; those of tick `upto` tick their sender
         off `waiting`."""
-        keep = []
-        for message in self.kept:
-            if message["tick"] > upto:
-                keep.append(message)
-                continue
+        due = [key for key, message in self.kept.items() if message["tick"] <= upto]
+        for key in due:
+            message = self.kept.pop(key)
             on_time = waiting is not None and message["tick"] == upto and sender_of(message) in waiting
             if apply(message, on_time) and on_time:
                 waiting.discard(sender_of(message))
-        self.kept = keep
 
     def barrier(self, tick: int, waiting: set[str], role: str, sender_of: Callable[[Message], str], apply: Apply,
                 *, slack: int = 0, until: float | None = None) -> set[str]:
@@ -113,36 +124,40 @@ class Lockstep:
         """Wait for a message of `tick` from every sender in `waiting` that is alive in `role` (see the module
         docstring); `slack` = how many ticks ahead the world may be (1: this node's own answer is out)."""
         deadline = time.monotonic() + self.deadline_s
+        next_check = time.monotonic() + POLL_S
         while waiting and not self.stop.is_set():
             now = time.monotonic()
             if until is not None and now >= until:
                 return waiting
             item = self.box.get(POLL_S if until is None else max(0.0, min(POLL_S, until - now)))
-            if item is None:
+            if item is not None and self._moved_on(item[1], tick, waiting, sender_of, apply, slack):
+                return self._missing(waiting)
+            if item is None or time.monotonic() >= next_check:  # on a timer too: a flood must not hide the deadline
+                next_check = time.monotonic() + POLL_S
                 waiting &= set(self.membership.ids(role))
                 if waiting and until is None and time.monotonic() > deadline:
                     log.warning("%s: tick %d: nothing from %s within %.1f s", self.name, tick, sorted(waiting),
                                 self.deadline_s)
                     return self._missing(waiting)
-                continue
-            message = item[1]
-            if message["kind"] == "tick":
-                if message["tick"] > tick:
-                    self.next = message
-                    if message["tick"] > tick + slack:  # the world moved on without us
-                        return self._missing(waiting)
-                continue
+        return waiting
+
+    def _moved_on(self, message: Message, tick: int, waiting: set[str], sender_of, apply: Apply, slack: int) -> bool:
+        """Take one message at the barrier of `tick`; True if it says the world moved on without us."""
+        if message["kind"] == "tick":
             if message["tick"] > tick:
-                self.kept.append(message)
-                continue
-            on_time = message["tick"] == tick and sender_of(message) in waiting
-            if not apply(message, on_time):
-                continue
+                self.next = message
+                return message["tick"] > tick + slack
+            return False
+        if message["tick"] > tick:
+            self._keep(message, tick)
+            return False
+        on_time = message["tick"] == tick and sender_of(message) in waiting
+        if apply(message, on_time):
             if on_time:
                 waiting.discard(sender_of(message))
             elif message["tick"] < tick:
                 self.late += 1
-        return waiting
+        return False
 
     def _missing(self, waiting: set[str]) -> set[str]:
         self.missed += 1

@@ -9,8 +9,8 @@ fixed 30 Hz; an action that misses its tick applies on the next one (the tick co
 A new agent token joins the lockstep SETTLE_S later (its subscriptions have reached every node by
 then), on a robot added at a random free pose (or its old robot if it rejoins).
 Snapshots: every --snapshot-every ticks the world writes <out>/world/record-<from>.npz (the record
-rows since the last snapshot; equal neighbours are merged, so a run keeps O(log ticks) of them, and one
-when it ends) and then, atomically, <out>/world/snapshot.json (tick, episode, poses,
+rows since the last snapshot; equal neighbours are merged, so a run keeps a bounded number of them, and
+one when it ends) and then, atomically, <out>/world/snapshot.json (tick, episode, poses,
 rng state, robots, members, counters). A world started on a run directory holding a snapshot of the
 same run resumes from it: poses and tick of the snapshot, record rows up to it.
 """
@@ -47,6 +47,7 @@ SNAPSHOT_EVERY = 500
 SNAPSHOT_SCHEMA = "qrts-swarm/world-snapshot/2"
 SNAPSHOT_FILE = "snapshot.json"
 TICK_ARRAYS = ("rewards", "inside", "avoiding", "present")  # the record's per-tick, per-robot arrays
+MAX_CHUNK_TICKS = 65_536  # no merge beyond: a merge is a pause of the loop, so it stays a few MB
 
 
 def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
@@ -65,10 +66,13 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
     tick_key = keys.tick(run_id)
     bus.publisher(tick_key)
     record = _Record(cfg.episodes * cfg.iterations)
-    acts_barrier = Lockstep(acts, membership, node.stop, deadline_s, name="world")
+    acts_barrier = Lockstep(acts, membership, node.stop, deadline_s, name="world", keep_ahead=0)  # no act is early
     tick = 0
     try:
         snapshot = _load_snapshot(out, run_id, record) if out is not None else None
+        if out is not None and snapshot is None:  # a fresh start: chunks of an unreadable snapshot are not ours
+            for _, stale in _chunks(snapshot_dir(out)):
+                stale.unlink()
         if not _wait_to_start(cfg, membership, node, start_timeout_s, resuming=snapshot is not None):
             return 0
         swarm = _Robots(cfg, membership, record, snapshot)
@@ -190,7 +194,6 @@ def _save_snapshot(out, run_id, record, since, tick, episode, iteration, swarm: 
     """The record rows [since, tick) as a chunk, then the state (atomically, naming the chunks it needs)."""
     folder = snapshot_dir(out)
     _write_chunk(folder / f"record-{since}.npz", record.chunk(since, tick))
-    _compact(folder, record, tick)
     state = {"schema": SNAPSHOT_SCHEMA, "run_id": run_id, "tick": tick, "episode": episode, "iteration": iteration,
              "poses": swarm.world.poses.tolist(), "rng": swarm.world.rng.bit_generator.state,
              "join_rng": swarm.join_rng.bit_generator.state, "violations": swarm.world.violations.to_dict(),
@@ -200,6 +203,7 @@ def _save_snapshot(out, run_id, record, since, tick, episode, iteration, swarm: 
                                                                      record.deadline_misses]}
     # JSON, not pickle: loading a run directory must never run code from it (floats round-trip exactly)
     rundir.atomic_write_bytes(folder / SNAPSHOT_FILE, json.dumps(state).encode())
+    _compact(folder, record, tick)  # after the state: a merged chunk never reaches past the snapshot on disk
 
 
 def _write_chunk(path: Path, arrays: dict[str, np.ndarray]) -> None:
@@ -223,13 +227,14 @@ def _merge_chunks(folder: Path, record: "_Record", tick: int) -> None:
 
 
 def _compact(folder: Path, record: "_Record", tick: int) -> None:
-    """Merge the two newest chunks while they cover equally many ticks (a binary counter), so a run of T ticks
-    keeps at most log2(T / snapshot_every) + 1 chunks. The merged file replaces the older one atomically,
+    """Merge the two newest chunks while they cover equally many ticks (a binary counter) and the merged one
+    stays within MAX_CHUNK_TICKS, so a run of T ticks keeps at most T / MAX_CHUNK_TICKS + log2 of that many
+    snapshots + 1 chunks (a 1M-tick run with the default 500: 23). The merged file replaces the older one atomically,
     then the newer is removed: a crash between the two leaves overlapping chunks of equal rows."""
     chunks = _chunks(folder)
     while len(chunks) >= 2:
         (older, older_path), (newer, newer_path) = chunks[-2], chunks[-1]
-        if newer - older != tick - newer:
+        if newer - older != tick - newer or tick - older > MAX_CHUNK_TICKS:
             return
         _write_chunk(older_path, record.chunk(older, tick))
         newer_path.unlink()
@@ -254,7 +259,7 @@ def _load_snapshot(out: Path, run_id: str, record: "_Record") -> dict | None:
             if since >= state["tick"]:
                 continue
             with np.load(chunk, allow_pickle=False) as data:
-                record.put_chunk(since, data)
+                record.put_chunk(since, data, state["tick"])
         members, robot_ids = list(state["members"]), {int(robot): str(agent) for robot, agent in state["robot_ids"]}
         late_ticks, late_acts, deadline_misses = (int(v) for v in state["late"])
     except (OSError, ValueError, KeyError, TypeError, EOFError) as exc:
@@ -336,14 +341,17 @@ class _Record:
         first, last = -(-since // POSE_EVERY), -(-until // POSE_EVERY)
         return {**{name: getattr(self, name)[since:until] for name in TICK_ARRAYS}, "poses": self.poses[first:last]}
 
-    def put_chunk(self, since: int, data) -> None:
-        """Rows of a chunk written by chunk(since, ...) back in place (resume)."""
+    def put_chunk(self, since: int, data, until: int) -> None:
+        """Rows of a chunk written by chunk(since, ...) back in place (resume), none at or after `until` (the
+        snapshot's tick); a chunk of version 0.2.0 has no poses."""
         width = data["rewards"].shape[1]
         self._fit(width - 1)
+        rows = min(data["rewards"].shape[0], until - since)
         for name in TICK_ARRAYS:
-            getattr(self, name)[since:since + data[name].shape[0], :width] = data[name]
-        first = -(-since // POSE_EVERY)
-        self.poses[first:first + data["poses"].shape[0], :, :width] = data["poses"]
+            getattr(self, name)[since:since + rows, :width] = data[name][:rows]
+        if "poses" in data:
+            first, last = -(-since // POSE_EVERY), -(-(since + rows) // POSE_EVERY)
+            self.poses[first:last, :, :width] = data["poses"][:last - first]
 
     def join(self, agent: str, robot: int, tick: int) -> None:
         self._fit(robot)

@@ -2,14 +2,17 @@
 
     view = ArenaView("runs/first")        # joins the bus as a monitor member
     view.poll(0.5)                        # take in the ticks and metrics that arrived
-    frame = view.frame()                  # {"time", "tick", "ticks_per_s", "mcr", "members", "robots": [{"id", "pose", "state"}]}
+    frame = view.frame()                  # {"time", "tick", "ticks_per_s", "mcr", "members", "partition",
+                                          #  "robots": [{"id", "pose", "state", "group"}]}
     view.draw(fig)                        # the arena, the track, every robot with its id and heading
 
-A robot's state: `learning` (in the tick's lockstep, no robot within the nearby distance), `avoiding`
-(in the lockstep, handed to collision avoidance), `holding` (its token is alive but the world did not
-list it in the last tick: joining, or skipped at the deadline), `gone` (its token vanished; drawn
-where it was last seen). The world's `tick` carries the members' poses, so what the view shows is
-what the agents were told, within one tick.
+A robot's state: `learning` (its token alive, in the tick's lockstep, no robot within the nearby
+distance), `avoiding` (the same, handed to collision avoidance), `holding` (its token is alive but the
+world's last tick did not list it: it left the lockstep and came back, or the world is between
+episodes of its membership), `gone` (its token vanished; drawn where it was last seen). A joining
+agent shows once the world lists it (its first pose). The world's `tick` carries the members' poses, so what the view shows is
+what the agents were told, within one tick. Fault directives (`qrts-swarm fault`) are read too: a
+partition draws each group's robots with its own outline colour and lists the groups; `heal` clears.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib.patches import Circle
 
 from qrts_swarm.bus import Inbox, SessionOptions, keys
 from qrts_swarm.core.config import Config
@@ -30,6 +34,7 @@ from qrts_swarm.ops.analysis import figures
 from qrts_swarm.ops.live.control import RunRef, resolve
 from qrts_swarm.ops.live.monitor import Monitor
 
+GROUP_COLOURS = ("#1f77b4", "#9467bd", "#8c564b", "#e377c2", "#17becf")  # outlines of partition groups
 STATE_COLOURS = {"learning": "#2ca02c", "avoiding": figures.AVOIDING_COLOUR, "holding": "#ff7f0e",
                  "gone": "#bbbbbb"}
 
@@ -50,18 +55,30 @@ class ArenaView:
         self.monitor = Monitor(ref, options)
         self.ticks = Inbox()
         self.monitor.bus.subscribe(keys.tick(ref.run_id), "tick", self.ticks)
+        self.faults = Inbox()
+        self.monitor.bus.subscribe(keys.fault(ref.run_id), "fault", self.faults)
+        self.partition: list[list[str]] = []  # the groups of the last partition directive (healed: none)
         self.latest: dict[str, Any] | None = None
+        self._world_joined: float | None = None
         self.last_pose: dict[str, np.ndarray] = {}  # every agent ever listed: where it was last seen
 
     def poll(self, timeout: float = 0.0) -> int:
         """Take in the ticks and metrics that arrived (waiting up to `timeout` for a tick); returns the ticks."""
         items = self.ticks.drain(timeout)
+        world = [m.joined for m in self.monitor.membership.history() if m.role == "world" and m.alive]
+        if world and world[-1] != self._world_joined:  # a (re)started world counts from its snapshot again
+            self._world_joined, self.latest = world[-1], None
         for _, message in items:
-            if self.latest is None or message["tick"] > self.latest["tick"] or message["tick"] < self.latest["tick"] - 1000:
-                self.latest = message  # the newest, or a restarted world's first (it counts from its snapshot)
+            if self.latest is None or message["tick"] > self.latest["tick"]:
+                self.latest = message
         if self.latest is not None:
             for i, agent in enumerate(self.latest["agents"]):
                 self.last_pose[agent] = np.asarray(self.latest["poses"])[:, i]
+        for _, directive in self.faults.drain():
+            if directive["op"] == "partition":
+                self.partition = [[str(m) for m in group] for group in directive["args"].get("groups", [])]
+            elif directive["op"] == "heal":
+                self.partition = []
         self.monitor.poll()
         return len(items)
 
@@ -71,15 +88,18 @@ class ArenaView:
         alive = set(self.monitor.membership.ids("agent"))
         robots = []
         for agent, pose in sorted(self.last_pose.items()):
-            if agent in listed:
+            if agent not in alive:
+                state = "gone"
+            elif agent in listed:
                 state = "avoiding" if bool(self.latest["nearby"][listed[agent]]) else "learning"
             else:
-                state = "holding" if agent in alive else "gone"
-            robots.append({"id": agent, "pose": [round(float(v), 4) for v in pose], "state": state})
+                state = "holding"
+            group = next((g for g, members in enumerate(self.partition) if agent in members), None)
+            robots.append({"id": agent, "pose": [round(float(v), 4) for v in pose], "state": state, "group": group})
         world = self.monitor.latest.get(("world", keys.WORLD_ID), {})
         return {"time": round(time.time(), 3), "tick": None if self.latest is None else int(self.latest["tick"]),
                 "ticks_per_s": world.get("ticks_per_s"),
-                "mcr": world.get("mcr"), "members": sorted(alive), "robots": robots}
+                "mcr": world.get("mcr"), "members": sorted(alive), "partition": self.partition, "robots": robots}
 
     def draw(self, fig, frame: dict[str, Any] | None = None) -> dict[str, Any]:
         """Draw `frame` (default: the current one) on `fig`; returns it."""
@@ -91,6 +111,10 @@ class ArenaView:
             poses = np.array([r["pose"] for r in frame["robots"]]).T
             figures.draw_robots(ax, poses, colours=[STATE_COLOURS[r["state"]] for r in frame["robots"]])
             for robot in frame["robots"]:
+                if robot["group"] is not None:  # a ring in the group's colour around the robot
+                    ax.add_patch(Circle(robot["pose"][:2], 1.9 * figures.ROBOT_RADIUS, fill=False, lw=2.0,
+                                                edgecolor=GROUP_COLOURS[robot["group"] % len(GROUP_COLOURS)], zorder=6))
+            for robot in frame["robots"]:
                 ax.annotate(robot["id"], (robot["pose"][0], robot["pose"][1]), xytext=(6, 6), textcoords="offset points",
                             fontsize=8, zorder=6)
         counts = {s: sum(r["state"] == s for r in frame["robots"]) for s in STATE_COLOURS}
@@ -98,7 +122,9 @@ class ArenaView:
         mcr = "-" if frame["mcr"] is None else f"{frame['mcr']:+.3f}"
         ax.set_title(f"tick {frame['tick'] if frame['tick'] is not None else '-'}   {rate} ticks/s   MCR {mcr}   "
                      f"members {', '.join(frame['members']) or '-'}\n"
-                     + "   ".join(f"{state} {counts[state]}" for state in STATE_COLOURS), fontsize=9)
+                     + "   ".join(f"{state} {counts[state]}" for state in STATE_COLOURS)
+                     + (f"   partition {' | '.join(','.join(g) for g in frame['partition'])}" if frame["partition"] else ""),
+                     fontsize=9)
         return frame
 
     def close(self) -> None:
@@ -113,13 +139,14 @@ def record(run: str | os.PathLike, seconds: float, *, frames_dir: Path | None = 
     fig = figures.new_figure()
     states = []
     try:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            view.poll(interval)
+        start = time.monotonic()
+        while time.monotonic() < start + seconds:
+            view.poll(interval if view.latest is None else 0.0)
             state = view.draw(fig)
             states.append(state)
             if frames_dir is not None:
                 figures.save_png(fig, frames_dir / f"frame-{len(states) - 1:04d}.png", tight_layout=False)
+            time.sleep(max(0.0, start + len(states) * interval - time.monotonic()))  # one frame per interval
         if frames_dir is not None:
             rundir.write_json(frames_dir / "frames.json", states)
         if gif is not None and states:  # every recorded state drawn again, one GIF frame each
@@ -135,11 +162,11 @@ def show(run: str | os.PathLike, interval: float = 0.25, options: SessionOptions
     from matplotlib.animation import FuncAnimation
 
     view = ArenaView(run, options)
-    fig = plt.figure(figsize=figures.FRAME_SIZE)
-    animation = FuncAnimation(fig, lambda _: (view.poll(), view.draw(fig)), interval=int(interval * 1000),
-                              cache_frame_data=False)
     try:
+        fig = plt.figure(figsize=figures.FRAME_SIZE)
+        animation = FuncAnimation(fig, lambda _: (view.poll(), view.draw(fig)), interval=int(interval * 1000),
+                                  cache_frame_data=False)
         plt.show()
-    finally:
         del animation
+    finally:
         view.close()
