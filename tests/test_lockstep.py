@@ -30,7 +30,7 @@ def test_a_barrier_applies_kept_rows_then_waits_and_counts_late_ones():
     for item in (rows("a1", 5), rows("a2", 3), rows("a2", 5)):
         box(*item)
     lockstep.next_tick(lambda m, on_time: applied.append((m["agent"], m["tick"], on_time)) or True)  # a1's row of 5
-    missing = lockstep.barrier(5, {"a1", "a2"}, "agent", lambda m: m["agent"],
+    missing = lockstep.barrier(5, {"a1", "a2"}, "agent",
                                lambda m, on_time: applied.append((m["agent"], m["tick"], on_time)) or True)
     assert missing == set() and lockstep.late == 1
     assert applied == [("a1", 5, True), ("a2", 3, False), ("a2", 5, True)]
@@ -59,7 +59,7 @@ def test_a_flood_does_not_hide_the_deadline():
 
     threading.Thread(target=flood, daemon=True).start()
     start = time.monotonic()
-    missing = lockstep.wait(0, {"a1", "a2"}, "agent", lambda m: m["agent"], lambda m, on_time: False)
+    missing = lockstep.wait(0, {"a1", "a2"}, "agent", lambda m, on_time: False)
     stop.set()
     assert missing == {"a1", "a2"} and lockstep.missed == 1 and lockstep.unheard == {"a1", "a2"}
     assert time.monotonic() - start < 5.0  # ended by its deadline, not by the flood stopping

@@ -5,6 +5,7 @@
     convergence_iteration(smoothed, 15_000)      # int | None: 90 % of the rise (the study's rule)
     settled_iteration(smoothed)                  # int | None: stays on the final plateau (the older rule)
     final_mcr(curve, 15_000)                     # mean MCR of the last window: `mcr_final` everywhere
+    smoothed, figures = curve_figures(curve, 15_000)   # all three, as summary.json and the experiments report them
     srp(inside), srp_per_episode(inside, cfg.iterations)
 """
 
@@ -106,3 +107,14 @@ def settled_iteration(smoothed_mcr: np.ndarray, tail: float = CONVERGENCE_TAIL,
     outside = np.flatnonzero(deviation > band * departure)
     first_settled = int(outside[-1]) + 1 if outside.size else 0
     return first_settled if first_settled < n - tail_length else None
+
+
+def curve_figures(curve: np.ndarray, window: int) -> tuple[np.ndarray, dict]:
+    """The smoothed MCR and the figures every run reports from it: `mcr_final`, `convergence_iteration`
+    (90 % of the rise) and `convergence_iteration_settled` (None for an empty run)."""
+    curve = np.asarray(curve, dtype=np.float64)
+    smoothed = movmean(curve, window)
+    empty = curve.size == 0
+    return smoothed, {"mcr_final": final_mcr(curve, window),
+                      "convergence_iteration": None if empty else convergence_iteration(smoothed, window),
+                      "convergence_iteration_settled": None if empty else settled_iteration(smoothed)}

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from qrts_swarm.core.config import Config
-from qrts_swarm.core.metrics import convergence_iteration, final_mcr, mcr, movmean, settled_iteration, srp
+from qrts_swarm.core.metrics import curve_figures, mcr, srp
 from qrts_swarm.engine import rundir
 from qrts_swarm.engine.train import TrainResult, train
 
@@ -31,7 +31,7 @@ def summarize(result: TrainResult, *, run_id: str, engine: str, members: list[di
     cfg = result.config
     curve = mcr(result.rewards) if result.ticks else np.zeros(0)
     window = rundir.smoothing_window(cfg.agents, result.ticks)
-    smoothed = movmean(curve, window)
+    _, figures = curve_figures(curve, window)
     return {
         "schema": rundir.SUMMARY_SCHEMA,
         "run_id": run_id,
@@ -46,10 +46,10 @@ def summarize(result: TrainResult, *, run_id: str, engine: str, members: list[di
         "completed": result.ticks == cfg.episodes * cfg.iterations,
         "wall_s": round(result.wall_s, 3),
         "ticks_per_s": round(result.ticks / result.wall_s, 1) if result.wall_s > 0 else None,
-        "mcr_final": final_mcr(curve, window),
+        "mcr_final": figures["mcr_final"],
         "mcr_window": window,
-        "convergence_iteration": convergence_iteration(smoothed, window) if result.ticks else None,
-        "convergence_iteration_settled": settled_iteration(smoothed) if result.ticks else None,
+        "convergence_iteration": figures["convergence_iteration"],
+        "convergence_iteration_settled": figures["convergence_iteration_settled"],
         "success_rate": srp(result.inside) if result.ticks else None,
         "q_swarm_sha256": rundir.q_swarm_sha256(result.q_swarm),
         "q_local_sha256": [rundir.q_swarm_sha256(q) for q in result.q_local],

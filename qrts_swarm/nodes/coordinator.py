@@ -69,7 +69,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             waiting = _start_tick(bus, swarm, lockstep, message, apply, restored if first_tick else None)
             first_tick = False
             # slack 1: agents that do not decide at t act before our rows, so tick t + 1 may come first
-            lockstep.wait(t, waiting, "agent", _sender, apply, slack=1)
+            lockstep.wait(t, waiting, "agent", apply, slack=1)
             with swarm.lock:
                 changed = swarm.refresh()
                 folded["tick"] = t + 1
@@ -137,7 +137,7 @@ def _start_tick(bus: Bus, swarm: MemberTables, lockstep: Lockstep, message: dict
     for agent in message["agents"]:
         swarm.add(agent)
     waiting = set(message["agents"])
-    lockstep.apply_kept(t, apply, waiting, _sender)
+    lockstep.apply_kept(t, apply, waiting)
     if t > 0 and newcomers:  # after the kept rows: a member's own table is newer than any row of it
         answered = _adopt(bus, swarm, newcomers)  # mid-run: a (re)started coordinator or a late member
         if restored is not None:
@@ -145,10 +145,6 @@ def _start_tick(bus: Bus, swarm: MemberTables, lockstep: Lockstep, message: dict
     if restored:
         log.info("coordinator: rebuilt Q_sw from %s", restored)
     return waiting
-
-
-def _sender(rows: dict) -> str:
-    return rows["agent"]
 
 
 def _adopt(bus: Bus, swarm: MemberTables, agents: list[str]) -> list[str]:

@@ -2,7 +2,7 @@
 
     lockstep = Lockstep(box, membership, node.stop, deadline_s, world_starts)
     message = lockstep.next_tick(apply)                 # agents, coordinator: the next `tick`, in order
-    lockstep.barrier(t, waiting, "agent", sender_of, apply)   # every live sender's message of tick t
+    lockstep.barrier(t, waiting, "agent", apply)         # every live sender's message of tick t
 
 What a barrier waits for: every live sender's message of tick t (a sender whose token vanished is
 no longer waited for), or the deadline (the silent senders are counted in `missed` and kept in
@@ -22,7 +22,7 @@ import threading
 import time
 from typing import Any, Callable
 
-from qrts_swarm.bus import Bus, Inbox, Membership
+from qrts_swarm.bus import Bus, Inbox, Membership, keys
 
 log = logging.getLogger("qrts_swarm.nodes.lockstep")
 POLL_S = 0.02  # how long a barrier wait blocks before it re-checks liveliness and the deadline
@@ -33,6 +33,11 @@ MAX_KEPT = 10_000  # messages kept aside at most (a late joiner's rows before it
 
 Message = dict[str, Any]
 Apply = Callable[[Message, bool], bool]
+
+
+def sender(message: Message) -> str:
+    """Who sent a message the barrier waits for: an agent's `act` or `q_rows` name it; `qsw_rows` is the coordinator's."""
+    return message.get("agent", keys.COORDINATOR_ID)
 
 
 class WorldStarts:
@@ -95,32 +100,31 @@ class Lockstep:
 
     def _keep(self, message: Message, tick: int) -> None:
         """Keep a message of a tick not reached; before the first tick (a late joiner) any tick is kept."""
-        key = (message["kind"], message.get("agent"), message["tick"])
+        key = (message["kind"], sender(message), message["tick"])
         too_far = tick >= 0 and message["tick"] > tick + self.keep_ahead
         if too_far or key in self.kept or len(self.kept) >= MAX_KEPT:
             self.dropped += 1
             return
         self.kept[key] = message
 
-    def apply_kept(self, upto: int, apply: Apply, waiting: set[str] | None = None,
-                   sender_of: Callable[[Message], str] | None = None) -> None:
+    def apply_kept(self, upto: int, apply: Apply, waiting: set[str] | None = None) -> None:
         """Apply the kept messages of ticks <= `upto` in arrival order; those of tick `upto` tick their sender
         off `waiting`."""
         due = [key for key, message in self.kept.items() if message["tick"] <= upto]
         for key in due:
             message = self.kept.pop(key)
-            on_time = waiting is not None and message["tick"] == upto and sender_of(message) in waiting
+            on_time = waiting is not None and message["tick"] == upto and sender(message) in waiting
             if apply(message, on_time) and on_time:
-                waiting.discard(sender_of(message))
+                waiting.discard(sender(message))
 
-    def barrier(self, tick: int, waiting: set[str], role: str, sender_of: Callable[[Message], str], apply: Apply,
-                *, slack: int = 0, until: float | None = None) -> set[str]:
+    def barrier(self, tick: int, waiting: set[str], role: str, apply: Apply, *, slack: int = 0,
+                until: float | None = None) -> set[str]:
         """apply_kept(tick) then wait(tick): returns the senders still missing (empty when complete)."""
-        self.apply_kept(tick, apply, waiting, sender_of)
-        return self.wait(tick, waiting, role, sender_of, apply, slack=slack, until=until)
+        self.apply_kept(tick, apply, waiting)
+        return self.wait(tick, waiting, role, apply, slack=slack, until=until)
 
-    def wait(self, tick: int, waiting: set[str], role: str, sender_of: Callable[[Message], str], apply: Apply,
-             *, slack: int = 0, until: float | None = None) -> set[str]:
+    def wait(self, tick: int, waiting: set[str], role: str, apply: Apply, *, slack: int = 0,
+             until: float | None = None) -> set[str]:
         """Wait for a message of `tick` from every sender in `waiting` that is alive in `role` (see the module
         docstring); `slack` = how many ticks ahead the world may be (1: this node's own answer is out)."""
         deadline = time.monotonic() + self.deadline_s
@@ -130,7 +134,7 @@ class Lockstep:
             if until is not None and now >= until:
                 return waiting
             item = self.box.get(POLL_S if until is None else max(0.0, min(POLL_S, until - now)))
-            if item is not None and self._moved_on(item[1], tick, waiting, sender_of, apply, slack):
+            if item is not None and self._moved_on(item[1], tick, waiting, apply, slack):
                 return self._missing(waiting)
             if item is None or time.monotonic() >= next_check:  # on a timer too: a flood must not hide the deadline
                 next_check = time.monotonic() + POLL_S
@@ -141,7 +145,7 @@ class Lockstep:
                     return self._missing(waiting)
         return waiting
 
-    def _moved_on(self, message: Message, tick: int, waiting: set[str], sender_of, apply: Apply, slack: int) -> bool:
+    def _moved_on(self, message: Message, tick: int, waiting: set[str], apply: Apply, slack: int) -> bool:
         """Take one message at the barrier of `tick`; True if it says the world moved on without us."""
         if message["kind"] == "tick":
             if message["tick"] > tick:
@@ -151,10 +155,10 @@ class Lockstep:
         if message["tick"] > tick:
             self._keep(message, tick)
             return False
-        on_time = message["tick"] == tick and sender_of(message) in waiting
+        on_time = message["tick"] == tick and sender(message) in waiting
         if apply(message, on_time):
             if on_time:
-                waiting.discard(sender_of(message))
+                waiting.discard(sender(message))
             elif message["tick"] < tick:
                 self.late += 1
         return False

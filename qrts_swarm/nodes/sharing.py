@@ -74,8 +74,7 @@ class CoordinatorShare(_Share):
         return True
 
     def wait_rows(self, lockstep: Lockstep, tick: int, acted: bool) -> None:
-        lockstep.barrier(tick, {keys.COORDINATOR_ID}, "coordinator", lambda m: keys.COORDINATOR_ID, self.apply,
-                         slack=int(acted))
+        lockstep.barrier(tick, {keys.COORDINATOR_ID}, "coordinator", self.apply, slack=int(acted))
 
     def _resync(self, lockstep: Lockstep) -> None:
         """The whole Q_sw again (`qsw/table`)."""
@@ -128,8 +127,7 @@ class PeerShare(_Share):
         self.swarm.set_rows(self.agent_id, states, self.q_own[states])
 
     def wait_rows(self, lockstep: Lockstep, tick: int, acted: bool) -> None:
-        lockstep.barrier(tick, set(self.members) - {self.agent_id}, "agent", lambda m: m["agent"], self.apply,
-                         slack=int(acted))
+        lockstep.barrier(tick, set(self.members) - {self.agent_id}, "agent", self.apply, slack=int(acted))
         self.swarm.refresh()
 
     def _resync(self, lockstep: Lockstep) -> None:

@@ -75,7 +75,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
                 stale.unlink()
         if not _wait_to_start(cfg, membership, node, start_timeout_s, resuming=snapshot is not None):
             return 0
-        swarm = _Robots(cfg, membership, record, snapshot)
+        swarm = _Robots(cfg, membership, record, snapshot, bus)
         if snapshot is not None:
             roster_changed.set()  # members that left while the world was down are dropped at the first tick
         world, tick = swarm.world, swarm.first_tick
@@ -92,13 +92,13 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             if out is not None and snapshot_every and tick % snapshot_every == 0 and tick > snapshot_from:
                 _save_snapshot(out, run_id, record, snapshot_from, tick, episode, iteration, swarm)
                 snapshot_from = tick
-            if (roster_changed.is_set() or swarm.seen_at) and swarm.update(membership, record, tick, roster_changed):
+            if (roster_changed.is_set() or swarm.seen_at) and swarm.update(membership, tick, roster_changed):
                 obs = world.observe()  # a robot was added
             fields, idx = swarm.tick_fields(cfg, obs, tick, episode)
             bus.tick_guard.advance(tick)  # acts outside the window around this tick are refused
             bus.put(tick_key, "tick", **fields)
             until = clock_start + (tick + 1) * period if cfg.clock == "realtime" else None
-            _collect_acts(acts_barrier, tick, swarm.members, swarm.robots, swarm.last_actions, record, node, until)
+            _collect_acts(acts_barrier, tick, swarm, record, node, until)
             record.observe(tick, idx, obs.inside[idx], obs.nearby[idx], obs.poses)
             obs, tick = world.step(swarm.last_actions), tick + 1
             if node.metrics_due():  # recent_mcr() then averages the rewards since the last metrics
@@ -125,7 +125,8 @@ class _Robots:
     """The world's robots and who drives them: agent id -> robot, the members of the next tick (in robot
     order), every robot's last command, and tokens seen but not yet admitted."""
 
-    def __init__(self, cfg: Config, membership: Membership, record: "_Record", snapshot: dict | None):
+    def __init__(self, cfg: Config, membership: Membership, record: "_Record", snapshot: dict | None, bus: Bus):
+        self.record, self.bus = record, bus
         self.join_rng = np.random.default_rng([cfg.seed, 7])  # poses of late robots; leaves the world's stream alone
         self.seen_at: dict[str, float] = {}
         if snapshot is None:
@@ -146,13 +147,13 @@ class _Robots:
         self.last_actions, self.first_tick = snapshot["last_actions"], snapshot["tick"]
         log.info("world: resumed from its snapshot at tick %d (episode %d)", self.first_tick, snapshot["episode"])
 
-    def update(self, membership: Membership, record: "_Record", tick: int, roster_changed: threading.Event) -> bool:
+    def update(self, membership: Membership, tick: int, roster_changed: threading.Event) -> bool:
         """Drop members whose token vanished; add tokens seen SETTLE_S ago (a robot each). True if a robot was added."""
         roster_changed.clear()
         alive = set(membership.ids("agent"))
         kept = [a for a in self.members if a in alive]
         for agent in set(self.members) - alive:
-            record.leave(agent, tick)
+            self.record.leave(agent, tick)
             log.info("world: %s left at tick %d", agent, tick)
         now = time.monotonic()
         grew = False
@@ -164,7 +165,7 @@ class _Robots:
                 self.robots[agent] = self.world.add_robot(self.join_rng)
                 grew = True
             kept.append(agent)
-            record.join(agent, self.robots[agent], tick)
+            self.record.join(agent, self.robots[agent], tick)
             log.info("world: %s joined at tick %d on robot %d", agent, tick, self.robots[agent])
         for agent in list(self.seen_at):
             if agent not in alive:
@@ -174,6 +175,17 @@ class _Robots:
             self.last_actions = np.concatenate((self.last_actions,
                                                 np.full(self.world.n - len(self.last_actions), STRAIGHT)))
         return grew
+
+    def take_act(self, message: dict, on_time: bool) -> bool:
+        """The barrier's handler of an `act`: its robot's command; on time, the reward of the awaited tick."""
+        robot = self.robots.get(message["agent"])
+        if robot is None:
+            self.bus.reject("unknown_sender", f"act from {message['agent']!r}, not a robot of this run")
+            return False
+        self.last_actions[robot] = message["action"]
+        if on_time:
+            self.record.reward(message["tick"], robot, message.get("reward"))
+        return True
 
     def tick_fields(self, cfg: Config, obs, tick: int, episode: int) -> tuple[dict, np.ndarray]:
         """The `tick` message's fields (the members' observations, in robot order) and their robot indices."""
@@ -286,22 +298,11 @@ def _wait_to_start(cfg: Config, membership: Membership, node: NodeRuntime, timeo
     return not node.stop.is_set()
 
 
-def _collect_acts(barrier: Lockstep, tick, members, robots, last_actions, record, node, until) -> None:
+def _collect_acts(barrier: Lockstep, tick, swarm: _Robots, record, node, until) -> None:
     """Wait at the barrier for act(tick) from every live member (lockstep) or until `until` (realtime); every
     act received sets its robot's command (a late one applies on the next tick)."""
-
-    def apply(message: dict, on_time: bool) -> bool:
-        robot = robots.get(message["agent"])
-        if robot is None:
-            node.bus.reject("unknown_sender", f"act from {message['agent']!r}, not a robot of this run")
-            return False
-        last_actions[robot] = message["action"]
-        if on_time:
-            record.reward(tick, robot, message.get("reward"))
-        return True
-
     late_before = barrier.late
-    missing = barrier.barrier(tick, set(members), "agent", lambda m: m["agent"], apply, until=until)
+    missing = barrier.barrier(tick, set(swarm.members), "agent", swarm.take_act, until=until)
     record.late_acts += barrier.late - late_before
     if node.stop.is_set():
         return

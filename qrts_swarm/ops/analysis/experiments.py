@@ -41,7 +41,7 @@ import numpy as np
 
 from qrts_swarm import __version__
 from qrts_swarm.core.config import Config, LearningConfig
-from qrts_swarm.core.metrics import convergence_iteration, final_mcr, mcr, movmean, settled_iteration, srp, srp_per_episode
+from qrts_swarm.core.metrics import curve_figures, mcr, srp, srp_per_episode
 from qrts_swarm.core.tracks import create_track
 from qrts_swarm.engine import rundir
 
@@ -216,8 +216,8 @@ def execute(spec: RunSpec) -> dict[str, Any]:
     cfg = spec.config()
     trained = train(cfg, on_progress=lambda tick, _: _report(spec.name, tick))
     window = rundir.smoothing_window(cfg.agents, trained.ticks)
-    smoothed = movmean(mcr(trained.rewards), window)
-    converged = convergence_iteration(smoothed, window)
+    smoothed, figures = curve_figures(mcr(trained.rewards), window)
+    converged = figures["convergence_iteration"]
     stride = max(1, trained.ticks // CURVE_POINTS)
     result: dict[str, Any] = {
         "spec": dataclasses.asdict(spec),
@@ -228,11 +228,11 @@ def execute(spec: RunSpec) -> dict[str, Any]:
         "mcr_window": window,
         "mcr_iteration": (np.arange(0, trained.ticks, stride) + 1).tolist(),  # 1-based, as on the paper's axes
         "mcr_smoothed": smoothed[::stride].round(5).tolist(),
-        "mcr_final": round(final_mcr(mcr(trained.rewards), window), 5),
+        "mcr_final": round(figures["mcr_final"], 5),
         "convergence_iteration": converged,
         "convergence_reason": None if converged is not None else
         "the smoothed MCR does not rise from its first full window to its last 10 %",
-        "convergence_iteration_settled": settled_iteration(smoothed),
+        "convergence_iteration_settled": figures["convergence_iteration_settled"],
         "srp_train": round(srp(trained.inside), 3),
         "srp_per_episode": srp_per_episode(trained.inside, cfg.iterations).round(3).tolist(),
         "avoidance_share": round(float(trained.avoiding.mean()), 5),

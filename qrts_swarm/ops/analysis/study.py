@@ -184,8 +184,8 @@ def _convergence(values: list[int | None], agents: int) -> dict[str, Any]:
 def summarize_arm(arm: Arm, runs_by_agents: dict[int, list[dict[str, Any]]], seeds: tuple[int, ...]) -> dict[str, Any]:
     summary: dict[str, Any] = {"summary": arm.summary, "post_hoc": arm.post_hoc, "config": arm.changes, "config_file": f"qrts_swarm/data/arms/{arm.name}.json",
                                "seeds": list(seeds), "agents": list(arm.agents)}
-    for key in ("srp_final", "srp_final_track", "convergence_iteration", "convergence_iteration_settled",
-                "srp_train", "mcr_final", "avoidance_share", "outside_arena_share"):
+    for key in ("srp_final", *(("srp_final_track",) if arm.both_starts else ()), "convergence_iteration",
+                "convergence_iteration_settled", "srp_train", "mcr_final", "avoidance_share", "outside_arena_share"):
         summary[key] = {}
     for n, runs in runs_by_agents.items():
         k = str(n)
@@ -198,8 +198,6 @@ def summarize_arm(arm: Arm, runs_by_agents: dict[int, list[dict[str, Any]]], see
         summary["mcr_final"][k] = _spread([r["mcr_final"] for r in runs])
         summary["avoidance_share"][k] = _spread([r["avoidance_share"] for r in runs])
         summary["outside_arena_share"][k] = _spread([r["violations"]["boundary"] / (r["ticks"] * n) for r in runs])
-    if not arm.both_starts:
-        del summary["srp_final_track"]
     return summary
 
 

@@ -13,6 +13,7 @@ seeds of the 8-agent Table 2 is under 5 points.
 from __future__ import annotations
 
 import os
+import statistics
 from pathlib import Path
 from typing import Any
 
@@ -57,12 +58,6 @@ def _fig9_peak(results: dict[str, Any], arm: str, n: str) -> list[float]:
     episodes = results["protocol"]["srp_episodes"]
     return [srp_landmarks(results["runs"][f"{arm}_a{n}_s{s}"]["srp_per_episode"][:episodes])["peak"]
             for s in results["arms"][arm]["seeds"]]
-
-
-def _median(values: list[float]) -> float:
-    ordered = sorted(values)
-    k = len(ordered)
-    return (ordered[(k - 1) // 2] + ordered[k // 2]) / 2
 
 
 def render_study(results: dict[str, Any], figures: str, paper_run: dict[str, Any] | None = None) -> str:
@@ -117,7 +112,7 @@ def _readings(results) -> list[str]:
             "peak episode, figures | paper's Fig. 9 |", "|---|---|---|---|---|---|"]
     for n in ("1", "4", "8"):
         rows.append(f"| {n} | {text['srp_train'][n]['mean']:.1f} % | {fig['srp_train'][n]['mean']:.1f} % | "
-                    f"{_median(_fig9_peak(results, 'text', n)):.1f} % | {_median(_fig9_peak(results, 'figures', n)):.1f} % "
+                    f"{statistics.median(_fig9_peak(results, 'text', n)):.1f} % | {statistics.median(_fig9_peak(results, 'figures', n)):.1f} % "
                     f"| reaches {FIG9_REACHES[n]:.0f} % |")
     rows += ["", "Training SRP: the whole run's eq. 5, mean over seeds. Peak episode: the best of the first "
              f"{results['protocol']['srp_episodes']} training episodes' SRP, median over seeds.", ""]
@@ -140,8 +135,8 @@ def _verdicts(results) -> list[str]:
     for n in ("1", "4", "8"):
         peaks = _fig9_peak(results, results["reproduction_arm"], n)
         rows.append(f"| Fig. 9, {n} agent(s), training SRP reaches | {FIG9_REACHES[n]:.0f} % | "
-                    f"{_median(peaks):.1f} % (seeds {_seeds_list(peaks)}) | "
-                    f"{_median(_fig9_peak(results, 'text', n)):.1f} % | {_short(_median(peaks), FIG9_REACHES[n])} |")
+                    f"{statistics.median(peaks):.1f} % (seeds {_seeds_list(peaks)}) | "
+                    f"{statistics.median(_fig9_peak(results, 'text', n)):.1f} % | {_short(statistics.median(peaks), FIG9_REACHES[n])} |")
     conv = repro["convergence_iteration"]
     for n in ("1", "4", "8"):
         goal = paper["convergence_iteration"][n] / 2
@@ -184,7 +179,7 @@ def _arm_table(results) -> list[str]:
             label = f"`{name}` (post hoc)" if arm.get("post_hoc") else f"`{name}`"
             outside = arm["outside_arena_share"][n]["mean"]
             rows.append(f"| {label} | {n} | {final['mean']:.2f} ± {final['std']:.2f} % "
-                        f"({_median(final['episode_std_by_seed']):.2f}) | {_it(conv['median'])} "
+                        f"({statistics.median(final['episode_std_by_seed']):.2f}) | {_it(conv['median'])} "
                         f"({_seeds_list(conv['by_seed'], '{:,.0f}')}) | {_it(conv['median_agent_experience'])} | "
                         f"{_it(settled['median'])} | {arm['srp_train'][n]['mean']:.1f} % | "
                         f"{arm['mcr_final'][n]['mean']:+.3f} | {100 * arm['avoidance_share'][n]['mean']:.1f} % | "
@@ -206,8 +201,8 @@ def _starts(results) -> list[str]:
         for n in map(str, arm["agents"]):
             a, t = arm["srp_final"][n], arm["srp_final_track"][n]
             ref = results["paper"]["srp_final"][n]
-            rows.append(f"| `{name}` | {n} | {a['mean']:.2f} ± {a['std']:.2f} % (episodes ± {_median(a['episode_std_by_seed']):.2f}) "
-                        f"| {t['mean']:.2f} ± {t['std']:.2f} % (episodes ± {_median(t['episode_std_by_seed']):.2f}) "
+            rows.append(f"| `{name}` | {n} | {a['mean']:.2f} ± {a['std']:.2f} % (episodes ± {statistics.median(a['episode_std_by_seed']):.2f}) "
+                        f"| {t['mean']:.2f} ± {t['std']:.2f} % (episodes ± {statistics.median(t['episode_std_by_seed']):.2f}) "
                         f"| {ref['mean']:.2f} ± {ref['std']:.2f} % |")
     rows += ["", "The paper's ± (1.83 / 1.12 / 0.49) reads as a std over episodes of one trained swarm; compare it "
              "with the episode std in brackets.", ""]
