@@ -10,7 +10,7 @@ from qrts_swarm.cli.common import fail
 from qrts_swarm.core.config import ConfigError, RobotConfig
 from qrts_swarm.core.tracks import TrackError
 from qrts_swarm.engine.rundir import CheckpointError
-from qrts_swarm.ops.export.robotarium import DEFAULT_ITERATIONS, export_robotarium
+from qrts_swarm.ops.export.robotarium import API, DEFAULT_API, DEFAULT_ITERATIONS, export_robotarium
 
 ROBOT = RobotConfig()
 
@@ -26,12 +26,15 @@ ROBOT = RobotConfig()
 @click.option("--track", type=str, default=None,
               help="Track preset or JSON track file [default: the one the table was trained on].")
 @click.option("--seed", type=int, default=0, show_default=True, help="Initial poses and tie breaks.")
-def export_robotarium_command(q_file, agents, out, iterations, track, seed) -> None:
+@click.option("--api", type=click.Choice([str(a) for a in sorted(API, reverse=True)]), default=str(DEFAULT_API),
+              show_default=True,
+              help="rps API: 2, the Robotarium's simulator today (2.1.0); 0, the PyPI robotarium-python-simulator 0.0.0.")
+def export_robotarium_command(q_file, agents, out, iterations, track, seed, api) -> None:
     """Write ONE self-contained script the Robotarium accepts (rps + numpy), carrying the table."""
     try:
         path = export_robotarium(Path(q_file), agents=agents, out=Path(out), iterations=iterations, track=track,
-                                 seed=seed)
+                                 seed=seed, api=int(api))
     except (CheckpointError, TrackError, ConfigError) as exc:
         fail(str(exc))
-    click.echo(f"wrote {path}: {agents} robot(s), {iterations} iterations; run it with "
+    click.echo(f"wrote {path} for rps API {api}: {agents} robot(s), {iterations} iterations; run it with "
                f"`python {path}` (rps) or submit it to the Robotarium")
