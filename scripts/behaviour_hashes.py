@@ -18,7 +18,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from qrts_swarm.core.config import Config, LearningConfig
+from qrts_swarm.core.config import Config, LearningConfig, LinkConfig
 from qrts_swarm.engine import rundir
 from qrts_swarm.engine.train import train
 
@@ -31,7 +31,7 @@ BUS = [(aggregation, comm_range, delay) for aggregation, comm_range in
 def record() -> dict[str, dict]:
     hashes = {}
     for aggregation, comm_range, delay in INPROCESS:
-        cfg = Config(agents=4, episodes=2, iterations=1500, seed=5, aggregation=aggregation, comm_range=comm_range,
+        cfg = Config(agents=4, episodes=2, iterations=1500, seed=5, aggregation=aggregation, links=LinkConfig(comm_range=comm_range),
                      learning=LearningConfig(step_delay=delay))
         result = train(cfg)
         hashes[f"inprocess_{aggregation}_r{comm_range}_d{delay}"] = {

@@ -11,7 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 from qrts_swarm.cli.main import cli
-from qrts_swarm.core.config import Config
+from qrts_swarm.core.config import Config, LinkConfig
 from qrts_swarm.core.qrts import swarm_aggregate
 from qrts_swarm.engine import rundir
 from qrts_swarm.engine.run import run_inprocess
@@ -56,7 +56,7 @@ def test_p2p_without_range_equals_coordinator_and_range_limits_sharing():
     p2p = train(cfg.replace(aggregation="p2p"))
     assert np.array_equal(coordinator.q_local, p2p.q_local)
     # robots never come within 5 cm of each other, so with that range nobody hears anybody
-    ranged = train(cfg.replace(aggregation="p2p", comm_range=0.05))
+    ranged = train(cfg.replace(aggregation="p2p", links=LinkConfig(comm_range=0.05)))
     alone = train(cfg.replace(aggregation="independent"))
     assert not np.array_equal(ranged.q_local, coordinator.q_local)
     assert np.array_equal(ranged.q_local, alone.q_local)

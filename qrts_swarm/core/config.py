@@ -119,10 +119,26 @@ class AvoidanceConfig:
 
 
 @dataclass(frozen=True)
+class LinkConfig:
+    """The link model of knowledge messages (core/links.py, docs/resilience.md): loss, delay, range,
+    partitions, churn; the defaults are a perfect network and exact lockstep."""
+
+    loss: float = flag(0.0, "Probability that one knowledge message is lost on one link (seeded, exact).")
+    delay: int = 0  # ticks a knowledge message takes to arrive
+    comm_range: float = flag(0.0, "p2p/relay: rows reach only peers this close, metres (0 = any).")
+    staleness: int = flag(0, "K: decide at tick t on the rows of tick t - K; a row still missing then is skipped.")
+    # ({"from": tick, "until": tick, "groups": [[-1, 0, 1], [2, 3]]}, ...): links between groups are cut in
+    # [from, until); nodes are agent indices, -1 the coordinator; a node in no group is alone
+    partitions: tuple = ()
+    churn_every: int = 0  # ticks; at each multiple, churn_fraction of the learners are replaced by new ones
+    churn_fraction: float = 0.25
+
+
+@dataclass(frozen=True)
 class Config:
     """One run: the swarm, the protocol (episodes of `iterations` ticks) and every section above."""
 
-    AGGREGATIONS = ("coordinator", "p2p", "independent")
+    AGGREGATIONS = ("coordinator", "p2p", "relay", "independent")
     CLOCKS = ("lockstep", "realtime")
     RESETS = ("arena", "track")
 
@@ -131,8 +147,8 @@ class Config:
     episodes: int = flag(200, "Episodes, each from random poses.")  # 200 x 5000 = 1M iterations
     track: str = flag("ellipse", "Track preset or a JSON track file.")
     seed: int = flag(0, "Seed of every random stream.")
-    aggregation: str = flag("coordinator", "How the swarm table is built.", AGGREGATIONS)
-    comm_range: float = flag(0.0, "p2p: take rows only from peers this close, metres (0 = any).")
+    aggregation: str = flag("coordinator", "How the swarm table is built (relay: p2p forwarding what it heard).",
+                            AGGREGATIONS)
     clock: str = flag("lockstep", "lockstep (deterministic) or realtime (30 Hz).", CLOCKS)
     reset: str = "arena"  # where robots start an episode: arena (anywhere) | track (inside it)
     robot: RobotConfig = field(default_factory=RobotConfig)
@@ -140,6 +156,7 @@ class Config:
     reward: RewardConfig = field(default_factory=RewardConfig)
     learning: LearningConfig = field(default_factory=LearningConfig)
     avoidance: AvoidanceConfig = field(default_factory=AvoidanceConfig)
+    links: LinkConfig = field(default_factory=LinkConfig)
 
     def replace(self, **changes: Any) -> "Config":
         return dataclasses.replace(self, **changes)
@@ -150,6 +167,9 @@ class Config:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "Config":
         """Build a Config from nested dicts (a JSON config file); unknown keys are errors."""
+        if isinstance(data, dict) and "comm_range" in data:  # before 0.3: a top-level key, now links.comm_range
+            data = {**data, "links": {"comm_range": data["comm_range"], **data.get("links", {})}}
+            del data["comm_range"]
         return _from_dict(cls, data, "")
 
     def validate(self) -> "Config":
@@ -164,7 +184,19 @@ class Config:
             (self.reset in self.RESETS, "reset", " | ".join(self.RESETS)),
             (self.avoidance.certificate_scope in AvoidanceConfig.CERTIFICATE_SCOPES, "avoidance.certificate_scope",
              " | ".join(AvoidanceConfig.CERTIFICATE_SCOPES)),
-            (self.comm_range >= 0, "comm_range", "a distance in metres >= 0 (0 = unlimited)"),
+            (self.links.comm_range >= 0, "links.comm_range", "a distance in metres >= 0 (0 = unlimited)"),
+            (self.links.comm_range == 0 or self.aggregation in ("p2p", "relay"), "links.comm_range",
+             "0 unless aggregation is p2p or relay (the coordinator has no position)"),
+            (0.0 <= self.links.loss < 1.0, "links.loss", "a probability in [0, 1)"),
+            (isinstance(self.links.delay, int) and 0 <= self.links.delay <= MAX_LAG, "links.delay",
+             f"an integer from 0 to {MAX_LAG} ticks"),
+            (isinstance(self.links.staleness, int) and 0 <= self.links.staleness <= MAX_LAG, "links.staleness",
+             f"an integer from 0 to {MAX_LAG} ticks"),
+            (isinstance(self.links.churn_every, int) and self.links.churn_every >= 0, "links.churn_every",
+             "an integer >= 0 (0 = no churn)"),
+            (0.0 < self.links.churn_fraction <= 1.0, "links.churn_fraction", "a fraction in (0, 1]"),
+            (all(_partition_ok(p) for p in self.links.partitions), "links.partitions",
+             'a list of {"from": tick, "until": tick, "groups": [[node, ...], ...]} (nodes: agent indices, -1 the coordinator)'),
             (0.0 <= lr.alpha <= 1.0, "learning.alpha", "a number in [0, 1]"),
             (0.0 <= lr.gamma < 1.0, "learning.gamma", "a number in [0, 1)"),
             (0.0 <= lr.epsilon <= 1.0, "learning.epsilon", "a number in [0, 1]"),
@@ -183,6 +215,17 @@ class Config:
             if not ok:
                 raise ConfigError(f"invalid {name}: {_current(self, name)!r}; accepted: {accepted}")
         return self
+
+
+MAX_LAG = 16  # ticks of delay or staleness: rows are kept aside this long at most
+
+
+def _partition_ok(cut: Any) -> bool:
+    try:
+        return (set(cut) == {"from", "until", "groups"} and all(isinstance(cut[k], int) for k in ("from", "until"))
+                and all(isinstance(node, int) and node >= -1 for group in cut["groups"] for node in group))
+    except TypeError:
+        return False
 
 
 def _current(cfg: Config, dotted: str) -> Any:

@@ -73,6 +73,15 @@ class Learners:
         self.deciding[:] = False
         self.actions[:] = STRAIGHT
 
+    def replace(self, agents: np.ndarray) -> None:
+        """Churn: new learners take over `agents` (positions in this object), with empty tables and nothing
+        in flight; each keeps drawing from its slot's stream, so both engines stay equal."""
+        self.q_local[agents] = 0.0
+        self.pending_state[agents] = NO_STATE
+        self.hold[agents] = 0
+        self.deciding[agents] = False
+        self.actions[agents] = STRAIGHT
+
     def observe(self, distances: np.ndarray, inside: np.ndarray, nearby: np.ndarray,
                 q_swarm: np.ndarray, training: bool = True) -> np.ndarray:
         """Phase 1: state s_t, reward r_t and, at a decision tick, the eq. 2 update of (s, a, r_t, s_t).

@@ -3,7 +3,8 @@
 One tick, the same order the distributed nodes follow:
   1. the world observes (sensors, inside flag, nearby flag)
   2. every agent's learning phase: Q-RTS update (eq. 2) of the transition that ends now
-  3. the swarm table is recomputed on the rows that changed (eq. 3)
+  3. the swarm tables are recomputed on the rows that changed (eq. 3), the link model deciding which
+     rows reach whom and when (engine/swarm_views.py)
   4. every agent's decision phase: epsilon-greedy on Q' (eq. 2) with the new swarm table
   5. the world moves: collision avoidance, robust certificate, wheel clip, Euler step
 
@@ -23,11 +24,12 @@ import numpy as np
 
 from qrts_swarm.core.config import Config
 from qrts_swarm.core.learner import Learners
-from qrts_swarm.core.qrts import refresh_swarm_rows, swarm_aggregate
+from qrts_swarm.core.links import LinkModel
 from qrts_swarm.core.state import N_ACTIONS, N_STATES
 from qrts_swarm.core.streams import world_rng
 from qrts_swarm.core.tracks import Track
 from qrts_swarm.core.world import World
+from qrts_swarm.engine.swarm_views import create_views
 
 
 PROGRESS_EVERY = 500  # ticks between progress callbacks
@@ -51,52 +53,6 @@ class TrainResult:
     pose_samples: np.ndarray | None = None  # (ceil(T / pose_every), 3, A) float32, ticks 0, k, 2k, ...
     pose_every: int = 0
     extra: dict = field(default_factory=dict)
-
-
-class SwarmTable:
-    """The swarm table(s) the agents see, kept by the rule of `cfg.aggregation`.
-
-    coordinator / p2p without range: one Q_sw, eq. 3 over every agent's table.
-    p2p with comm_range > 0: agent i keeps the latest rows it received from each peer in range,
-    and its own Q_sw view is eq. 3 over those (DQ-RTS style).
-    independent: each agent sees its own table, so Q' = Q_i and eq. 2 is plain Q-learning.
-    """
-
-    def __init__(self, cfg: Config, n_agents: int, q_local: np.ndarray):
-        self.mode = cfg.aggregation
-        self.comm_range = cfg.comm_range
-        self.q_local = q_local
-        if self.mode == "independent":
-            self.view = q_local  # (A, S, 3): the caller's own tables, live
-        elif self.mode == "p2p" and self.comm_range > 0:
-            self.received = np.repeat(q_local[None], n_agents, axis=0)  # (A_receiver, A_sender, S, 3)
-            self.view = swarm_aggregate(self.received.swapaxes(0, 1))  # (A, S, 3)
-        else:
-            self.view = swarm_aggregate(q_local)  # (S, 3)
-
-    def update(self, changed: np.ndarray, poses: np.ndarray) -> None:
-        """Recompute the swarm rows agents changed this tick (changed (A,), -1 = none)."""
-        if self.mode == "independent":
-            return
-        senders = (changed >= 0).nonzero()[0]
-        if senders.size == 0:
-            return
-        # A row two agents changed appears twice: harmless, both write the same aggregate.
-        rows = changed[senders]
-        if self.mode == "p2p" and self.comm_range > 0:
-            xy = poses[:2]
-            in_range = np.hypot(xy[0][:, None] - xy[0], xy[1][:, None] - xy[1]) <= self.comm_range
-            # a sender's new row reaches every receiver in range (and itself): one write per (receiver, sender)
-            receivers, k = in_range.take(senders, axis=1).nonzero()
-            sender, row = senders[k], rows[k]
-            self.received[receivers, sender, row] = self.q_local[sender, row]
-            self.view[:, rows] = swarm_aggregate(self.received.take(rows, axis=2).swapaxes(0, 1))  # eq. 3 over senders
-        else:
-            refresh_swarm_rows(self.view, self.q_local, rows)
-
-    def global_table(self) -> np.ndarray:
-        """Q_sw over all agents' tables (what summary.json hashes), whatever the mode."""
-        return swarm_aggregate(self.q_local)
 
 
 def train(
@@ -125,7 +81,8 @@ def train(
     n_agents, n_ticks = cfg.agents, cfg.episodes * cfg.iterations
     world = World(cfg, n_agents, world_rng(cfg.seed))
     learners = Learners(cfg, range(n_agents), cfg.seed, q_init=_broadcast(q_init, n_agents))
-    swarm = SwarmTable(cfg, n_agents, learners.q_local)
+    swarm = create_views(cfg, learners.q_local)
+    links = LinkModel(cfg.links, cfg.seed)
 
     rewards = np.zeros((n_ticks, n_agents))
     inside = np.zeros((n_ticks, n_agents), dtype=bool)
@@ -140,8 +97,9 @@ def train(
             if track_schedule and tick in track_schedule:
                 world.set_track(track_schedule[tick])
                 obs = world.observe()
+            learners.replace(links.replaced(tick, n_agents))  # churn: new learners, empty tables
             changed = learners.observe(obs.distances, obs.inside, obs.nearby, swarm.view, training)
-            swarm.update(changed, obs.poses)
+            swarm.update(tick, changed, obs.poses)
             actions = learners.decide(swarm.view, training)
             rewards[tick], inside[tick], avoiding[tick] = learners.rewards, obs.inside, obs.nearby
             if poses is not None:

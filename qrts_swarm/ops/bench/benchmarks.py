@@ -232,7 +232,7 @@ def bench_train(quick: bool) -> dict:
 # phase -> (module, class, method) timed around each call; inclusive times (step holds avoidance and observe)
 TICK_PHASES = {
     "learner observe (state, reward, eq. 2)": ("qrts_swarm.core.learner", "Learners", "observe"),
-    "swarm table update (eq. 3)": ("qrts_swarm.engine.train", "SwarmTable", "update"),
+    "swarm table update (eq. 3)": ("qrts_swarm.engine.swarm_views", "CoordinatorViews", "update"),
     "learner decide (epsilon-greedy on Q')": ("qrts_swarm.core.learner", "Learners", "decide"),
     "world step": ("qrts_swarm.core.world", "World", "step"),
     "  world observe (rays, inside, nearby)": ("qrts_swarm.core.world", "World", "observe"),

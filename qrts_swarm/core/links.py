@@ -1,0 +1,90 @@
+"""The link model: which knowledge message reaches whom, and when, as pure functions of the run's config.
+
+    links = LinkModel(cfg.links, cfg.seed)
+    links.delivered(sender, receiver, "q_rows", tick)   # bool array, broadcast over the arguments
+    links.lag                                           # ticks between a row's send and its use
+    links.replaced(tick, n_agents)                      # agent slots whose learner is replaced at this tick
+    in_range(poses, comm_range)                         # (N, N) bool: who hears whom (p2p, relay)
+
+A drop is decided by a hash of (seed, sender, receiver, message kind, tick), never by a random stream,
+so the in-process engine (for all agents at once) and every bus process (for the messages it receives)
+take the same decisions whatever the order in which messages travel: both engines end with the same
+tables (docs/resilience.md). Nodes are numbered by agent index; the coordinator is COORDINATOR.
+Only knowledge messages (`q_rows`, `qsw_rows`) are subject to the model: `tick` and `act` are the
+robot's own link to its body and stay reliable.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from qrts_swarm.core.config import LinkConfig
+
+COORDINATOR = -1  # the coordinator's node number in drop decisions and partition groups
+KINDS = {"q_rows": 1, "qsw_rows": 2}  # message kind -> its code in the hash
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_M1, _M2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
+
+
+def _mix(x: np.ndarray) -> np.ndarray:
+    """splitmix64's finaliser: every input bit moves every output bit (uint64 arithmetic wraps)."""
+    x = (x ^ (x >> np.uint64(30))) * _M1
+    x = (x ^ (x >> np.uint64(27))) * _M2
+    return x ^ (x >> np.uint64(31))
+
+
+def link_uniform(seed: int, sender, receiver, kind: int, tick) -> np.ndarray:
+    """A uniform in [0, 1) for each (sender, receiver, tick) (broadcast), fixed by the five inputs alone."""
+    parts = np.broadcast_arrays(*(np.atleast_1d(np.asarray(v, dtype=np.int64)) for v in (sender, receiver, tick)))
+    start = (seed * int(_GOLDEN) + kind) & 0xFFFFFFFFFFFFFFFF  # Python ints: numpy scalars warn on wrapping
+    h = np.full(parts[0].shape, start, dtype=np.uint64)
+    for part in parts:  # chained, not xor-ed together: (1, 2) and (2, 1) are different links
+        h = _mix(h + part.astype(np.uint64) * _GOLDEN)
+    return (h >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
+
+
+def in_range(poses: np.ndarray, comm_range: float) -> np.ndarray:
+    """(N, N) bool: robot j hears robot i when their centres are at most comm_range apart (0: everyone)."""
+    n = poses.shape[1]
+    if comm_range <= 0:
+        return np.ones((n, n), dtype=bool)
+    x, y = poses[0], poses[1]
+    return np.hypot(x[:, None] - x, y[:, None] - y) <= comm_range
+
+
+class LinkModel:
+    """LinkConfig made callable (see the module docstring)."""
+
+    def __init__(self, links: LinkConfig, seed: int):
+        self.cfg, self.seed = links, seed
+        self.lag = max(links.delay, links.staleness)  # a row of tick u is used from tick u + lag
+        self.lossless = links.loss == 0 and not links.partitions
+
+    def delivered(self, sender, receiver, kind: str, tick) -> np.ndarray:
+        """True where the message of `kind` sent by `sender` at `tick` reaches `receiver` (node numbers)."""
+        shape = np.broadcast_shapes(np.shape(sender), np.shape(receiver), np.shape(tick))
+        ok = np.ones(shape or (1,), dtype=bool)
+        if self.cfg.loss > 0:
+            ok &= link_uniform(self.seed, sender, receiver, KINDS[kind], tick).reshape(ok.shape) >= self.cfg.loss
+        for cut in self.cfg.partitions:
+            ok &= ~(self._cut(cut, sender, receiver, tick).reshape(ok.shape))
+        return ok
+
+    @staticmethod
+    def _cut(cut: dict, sender, receiver, tick) -> np.ndarray:
+        """True where `cut` ({"from", "until", "groups"}) separates sender and receiver at tick."""
+        group = {node: g for g, members in enumerate(cut["groups"]) for node in members}
+        lookup = np.vectorize(lambda node: group.get(int(node), -2 - int(node)), otypes=[np.int64])  # unlisted: alone
+        s, r = np.broadcast_arrays(np.atleast_1d(sender), np.atleast_1d(receiver))
+        active = (np.asarray(tick) >= cut["from"]) & (np.asarray(tick) < cut["until"])
+        return active & (lookup(s) != lookup(r))
+
+    def replaced(self, tick: int, n_agents: int) -> np.ndarray:
+        """Agent slots whose learner is replaced at `tick`: at every churn_every-th tick the next
+        round(churn_fraction * n) slots in turn, so that over the run every slot is replaced alike."""
+        every = self.cfg.churn_every
+        if every <= 0 or tick <= 0 or tick % every:
+            return np.zeros(0, dtype=np.int64)
+        m = max(1, round(self.cfg.churn_fraction * n_agents))
+        start = (tick // every - 1) * m
+        return np.unique((start + np.arange(m)) % n_agents)

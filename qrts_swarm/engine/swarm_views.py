@@ -1,0 +1,170 @@
+"""The swarm tables the agents of the in-process engine see, one class per aggregation mode, each
+message of the bus engine made explicit so that the link model (core/links.py) acts on the same ones:
+
+    views = create_views(cfg, q_local)
+    views.update(tick, changed, poses)    # after the eq. 2 updates of tick t, before the decisions
+    views.view                            # (A, S, 3): agent i decides on views.view[i]
+    views.global_table()                  # eq. 3 over every agent's table (what summary.json hashes)
+
+coordinator: agent i's `q_rows` t reach the coordinator (its copy of each agent's rows) at tick
+t + delay; it publishes the Q_sw rows that changed (`qsw_rows` t), which agent j applies at tick t + lag.
+p2p: agent j keeps the latest rows it heard from each peer (within comm_range), and its view is eq. 3
+over those and its own. relay: p2p whose messages also carry the rows the sender accepted at its
+previous tick and, in turn, the rows of one state (tick mod S) of every origin it holds, each tagged
+with its origin agent and origin tick: a receiver keeps, per origin and state, the newest row it has
+heard, so knowledge crosses agents out of each other's range and an old row never overwrites a newer one. independent: each agent's view is its own table (eq. 1).
+lag = max(links.delay, links.staleness); without loss, delay, staleness or range every agent's view
+is eq. 3 over all tables after this tick's updates, the paper's Q-RTS.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from qrts_swarm.core.config import Config
+from qrts_swarm.core.links import COORDINATOR, LinkModel, in_range
+from qrts_swarm.core.qrts import refresh_swarm_rows, swarm_aggregate
+
+NONE = np.zeros(0, dtype=np.int64)
+
+
+class _Due:
+    """Messages in flight: pushed at their send tick, popped at send tick + lag."""
+
+    def __init__(self, lag: int):
+        self.lag, self.sent = lag, {}
+
+    def push(self, tick: int, message: tuple) -> None:
+        self.sent[tick] = message
+
+    def pop(self, tick: int) -> tuple[int, tuple] | None:
+        """(send tick, message) of the message due at `tick`, or None."""
+        sent = tick - self.lag
+        message = self.sent.pop(sent, None)
+        return None if message is None else (sent, message)
+
+
+class CoordinatorViews:
+    def __init__(self, cfg: Config, q_local: np.ndarray, links: LinkModel):
+        self.q_local, self.links, self.n = q_local, links, q_local.shape[0]
+        self.heard = q_local.copy()  # the coordinator's copy of every agent's table
+        self.q_swarm = swarm_aggregate(self.heard)  # the coordinator's Q_sw
+        self.view = np.repeat(self.q_swarm[None], self.n, axis=0)  # agent j's copy of Q_sw
+        self.to_coordinator, self.to_agents = _Due(links.cfg.delay), _Due(links.lag)
+        self.agents = np.arange(self.n)
+
+    def update(self, tick: int, changed: np.ndarray, poses: np.ndarray) -> None:
+        senders = (changed >= 0).nonzero()[0]
+        rows = changed[senders]
+        self.to_coordinator.push(tick, (senders, rows, self.q_local[senders, rows]))
+        due = self.to_coordinator.pop(tick)
+        folded = NONE
+        if due is not None:
+            sent, (senders, rows, values) = due
+            keep = self.links.delivered(senders, COORDINATOR, "q_rows", sent)
+            self.heard[senders[keep], rows[keep]] = values[keep]
+            folded = np.unique(rows[keep])
+            refresh_swarm_rows(self.q_swarm, self.heard, folded)
+        self.to_agents.push(tick, (folded, self.q_swarm[folded]))
+        due = self.to_agents.pop(tick)
+        if due is not None and due[1][0].size:
+            sent, (rows, values) = due
+            receivers = self.agents[self.links.delivered(COORDINATOR, self.agents, "qsw_rows", sent)]
+            self.view[receivers[:, None], rows] = values
+
+    def global_table(self) -> np.ndarray:
+        return swarm_aggregate(self.q_local)
+
+
+class PeerViews:
+    """p2p and relay (see the module docstring): copies[j, o] is what agent j holds of origin o's table,
+    ticks[j, o, s] the origin tick of that row (-1: the start table)."""
+
+    def __init__(self, cfg: Config, q_local: np.ndarray, links: LinkModel, relay: bool):
+        self.q_local, self.links, self.relay, self.n = q_local, links, relay, q_local.shape[0]
+        self.comm_range = cfg.links.comm_range
+        self.copies = np.repeat(q_local[None], self.n, axis=0)  # (receiver, origin, S, 3)
+        self.ticks = np.full(self.copies.shape[:3], -1, dtype=np.int64)
+        self.view = swarm_aggregate(self.copies.swapaxes(0, 1))  # (A, S, 3): eq. 3 over origins
+        self.in_flight = _Due(links.lag)
+        self.forward = (NONE, NONE, NONE)  # (holder, origin, state) accepted at the last delivery (relay)
+
+    def _message_rows(self, tick: int, senders: np.ndarray, rows: np.ndarray):
+        """The rows every agent sends at `tick`, flat: (sender, origin, state, values (K, 3), origin tick)."""
+        own = (senders, senders, rows, self.q_local[senders, rows], np.full(senders.size, tick))
+        if not self.relay:
+            return own
+        holder, origin, state = (np.concatenate(parts) for parts in zip(self.forward, self._sweep(tick)))
+        relayed = (holder, origin, state, self.copies[holder, origin, state], self.ticks[holder, origin, state])
+        return tuple(np.concatenate(parts) for parts in zip(own, relayed))
+
+    def _sweep(self, tick: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(holder, origin, state) of the rows of state `tick mod S` every agent holds (learned, not the start
+        table): over S ticks a relay agent sends all it knows, so peers that meet later still learn it."""
+        state = tick % self.copies.shape[2]
+        holder, origin = (self.ticks[:, :, state] >= 0).nonzero()
+        return holder, origin, np.full(holder.size, state)
+
+    def update(self, tick: int, changed: np.ndarray, poses: np.ndarray) -> None:
+        senders = (changed >= 0).nonzero()[0]
+        rows = changed[senders]
+        self.copies[senders, senders, rows] = self.q_local[senders, rows]  # own rows: at once
+        self.ticks[senders, senders, rows] = tick
+        touched = [(senders, rows)]
+        self.in_flight.push(tick, (self._message_rows(tick, senders, rows), in_range(poses, self.comm_range)))
+        due = self.in_flight.pop(tick)
+        accepted = (NONE, NONE, NONE)
+        if due is not None:
+            accepted = self._deliver(*due)
+            touched.append((accepted[0], accepted[2]))
+        if self.relay:
+            self.forward = accepted
+        holder, state = (np.concatenate(parts) for parts in zip(*touched))
+        if holder.size:
+            pairs = np.unique(holder * self.copies.shape[2] + state)
+            holder, state = np.divmod(pairs, self.copies.shape[2])
+            self.view[holder, state] = swarm_aggregate(self.copies[holder, :, state].swapaxes(0, 1))
+
+    def _deliver(self, sent: int, message: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Apply the rows sent at `sent` to every receiver they reach; returns (receiver, origin, state) applied."""
+        (sender, origin, state, values, origin_tick), reach = message
+        k, receiver = reach[sender].nonzero()  # receivers in range of each row's sender
+        keep = (receiver != sender[k]) & (receiver != origin[k])  # an agent's own rows are never overwritten
+        k, receiver = k[keep], receiver[keep]
+        if k.size and not self.links.lossless:
+            kept = self.links.delivered(sender[k], receiver, "q_rows", sent)
+            k, receiver = k[kept], receiver[kept]
+        newer = origin_tick[k] > self.ticks[receiver, origin[k], state[k]]
+        k, receiver = k[newer], receiver[newer]
+        if k.size > 1:  # one row per (receiver, origin, state): the newest (relayed copies may repeat one)
+            order = np.lexsort((origin_tick[k], state[k], origin[k], receiver))
+            k, receiver = k[order], receiver[order]
+            key = (receiver * self.n + origin[k]) * self.copies.shape[2] + state[k]
+            last = np.append(key[1:] != key[:-1], True)
+            k, receiver = k[last], receiver[last]
+        self.copies[receiver, origin[k], state[k]] = values[k]
+        self.ticks[receiver, origin[k], state[k]] = origin_tick[k]
+        return receiver, origin[k], state[k]
+
+    def global_table(self) -> np.ndarray:
+        return swarm_aggregate(self.q_local)
+
+
+class IndependentViews:
+    def __init__(self, q_local: np.ndarray):
+        self.q_local = self.view = q_local  # the agents' own tables, live: Q' = Q_i
+
+    def update(self, tick: int, changed: np.ndarray, poses: np.ndarray) -> None:
+        pass
+
+    def global_table(self) -> np.ndarray:
+        return swarm_aggregate(self.q_local)
+
+
+def create_views(cfg: Config, q_local: np.ndarray):
+    links = LinkModel(cfg.links, cfg.seed)
+    if cfg.aggregation == "coordinator":
+        return CoordinatorViews(cfg, q_local, links)
+    if cfg.aggregation in ("p2p", "relay"):
+        return PeerViews(cfg, q_local, links, relay=cfg.aggregation == "relay")
+    return IndependentViews(q_local)
