@@ -5,6 +5,7 @@
     cli/analysis.py  experiment, render                       (ops/analysis/)
     cli/bench.py     bench                                    (ops/bench/)
     cli/export.py    export-robotarium                        (ops/export/)
+    cli/rps.py       rps                                      (qrts_swarm.robotarium: rps scripts unchanged)
 
 A family's module is imported only when one of its commands runs (or --help lists them all), so a
 node process, which starts as `qrts-swarm world|agent|coordinator ...`, never imports the
@@ -40,6 +41,7 @@ COMMANDS = {
     "render": "qrts_swarm.cli.analysis:render",
     "bench": "qrts_swarm.cli.bench:bench",
     "export-robotarium": "qrts_swarm.cli.export:export_robotarium_command",
+    "rps": "qrts_swarm.cli.rps:rps",
 }
 
 

@@ -1,0 +1,57 @@
+"""Run an rps script under the real rps (2.1) as `qrts-swarm rps` runs it on the drop-in: the same seed,
+headless and unthrottled, and the same end-state record. Standalone (stdlib, numpy, rps): it runs
+in the rps 2.1 environment, where qrts_swarm is not installed.
+
+    .venv-rps2/bin/python qrts_swarm/ops/bench/rps_reference.py --seed 1 --record end.json SCRIPT.py
+
+Headless here is what --no-figure does on the drop-in: Agg, the figure built, the per-step redraw
+(ARobotarium._draw_robots) skipped; unthrottled: sim_in_real_time=False.
+"""
+
+import argparse
+import json
+import random
+import runpy
+import sys
+
+import matplotlib
+
+matplotlib.use("Agg")
+import numpy as np  # noqa: E402
+import rps.robotarium  # noqa: E402
+import rps.robotarium_abc  # noqa: E402
+
+created = []
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--seed", type=int, required=True)
+    parser.add_argument("--record", required=True)
+    parser.add_argument("script")
+    parser.add_argument("args", nargs=argparse.REMAINDER)
+    options = parser.parse_args()
+    robotarium_init = rps.robotarium.Robotarium.__init__
+
+    def init(self, **kwargs):
+        created.append(self)
+        robotarium_init(self, **{**kwargs, "sim_in_real_time": False})
+
+    rps.robotarium.Robotarium.__init__ = init
+    rps.robotarium_abc.ARobotarium._draw_robots = lambda self: None
+    random.seed(options.seed)
+    np.random.seed(options.seed)
+    sys.argv = [options.script, *options.args]
+    try:
+        runpy.run_path(options.script, run_name="__main__")
+    finally:
+        r = created[-1] if created else None
+        state = {"poses": None if r is None else np.asarray(r._poses).tolist(),
+                 "iterations": 0 if r is None else int(r._iteration),
+                 "errors": {} if r is None else {k: int(v) for k, v in r._errors.items()}}
+        with open(options.record, "w") as out:
+            json.dump(state, out)
+
+
+if __name__ == "__main__":
+    main()

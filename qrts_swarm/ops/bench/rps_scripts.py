@@ -1,0 +1,96 @@
+"""The acceptance of the drop-in: every example script of rps 2.1 (third_party/), run unchanged under rps
+2.1 and through `qrts-swarm rps`, with the same seed, headless and unthrottled on both sides, side by
+side: wall time of the whole process (ratio = rps's / ours), the end state and the error counts.
+
+    qrts-swarm bench --only rps_scripts          # benchmarks.py registers it; needs .venv-rps2
+
+rps 2.1 runs in its own environment (QRTS_RPS2_PYTHON, else .venv-rps2/bin/python, as .ci/run makes
+it) through rps_reference.py. End state: the last Robotarium's poses when the script ends; a match is
+every robot within MATCH_DISTANCE of its rps 2.1 position (the examples' own position_error).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[3]
+EXAMPLES = REPO / "third_party" / "robotarium_python_simulator-2.1.0" / "rps" / "examples"
+REFERENCE = Path(__file__).with_name("rps_reference.py")
+MATCH_DISTANCE = 0.05  # m
+SEED = 1
+TIMEOUT_S = 1800
+
+
+def rps2_python() -> Path | None:
+    python = Path(os.environ.get("QRTS_RPS2_PYTHON") or REPO / ".venv-rps2" / "bin" / "python")
+    return python if python.exists() else None
+
+
+def example_scripts() -> list[Path]:
+    """The examples that make a Robotarium (uni_ekf.py is a module one of them imports)."""
+    return sorted(p for p in EXAMPLES.rglob("*.py") if "robotarium.Robotarium(" in p.read_text())
+
+
+def _timed(command: list[str], cwd: Path, record: Path) -> tuple[float, dict, str]:
+    start = time.perf_counter()
+    done = subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=TIMEOUT_S,
+                          env={**os.environ, "MPLBACKEND": "Agg"})
+    seconds = time.perf_counter() - start
+    state = json.loads(record.read_text()) if record.exists() else {"poses": None, "iterations": 0, "errors": {}}
+    verdict = "ok" if done.returncode == 0 else f"exit {done.returncode}: {done.stderr.strip().splitlines()[-1:]}"
+    return seconds, state, verdict
+
+
+def compare_script(script: Path, rps2: Path, seed: int = SEED) -> dict:
+    """One example under both; its case of the report."""
+    with tempfile.TemporaryDirectory() as work:
+        work = Path(work)
+        ours_t, ours, ours_run = _timed([sys.executable, "-m", "qrts_swarm", "rps", "--no-figure", "--fast", "--seed",
+                                         str(seed), "--record", str(work / "ours.json"), str(script)], work,
+                                        work / "ours.json")
+        theirs_t, theirs, theirs_run = _timed([str(rps2), str(REFERENCE), "--seed", str(seed), "--record",
+                                               str(work / "theirs.json"), str(script)], work, work / "theirs.json")
+    case = {"script": str(script.relative_to(EXAMPLES)), "seed": seed, "ours_s": ours_t, "rps_s": theirs_t,
+            "ratio": theirs_t / ours_t, "ours_run": ours_run, "rps_run": theirs_run,
+            "iterations": {"ours": ours["iterations"], "rps": theirs["iterations"]},
+            "errors": {"ours": ours["errors"], "rps": theirs["errors"]}}
+    if ours["poses"] is not None and theirs["poses"] is not None:
+        a, b = np.array(ours["poses"]), np.array(theirs["poses"])
+        case["max_position_difference_m"] = float(np.max(np.hypot(a[0] - b[0], a[1] - b[1])))
+        case["end_state_match"] = case["max_position_difference_m"] <= MATCH_DISTANCE
+    else:
+        case["max_position_difference_m"], case["end_state_match"] = None, False
+    case["same_errors"] = ours["errors"] == theirs["errors"]
+    return case
+
+
+def compare_examples(quick: bool) -> dict:
+    """Every example, ours then rps 2.1's, one run each (a run is seconds to minutes of simulated time)."""
+    result = {"description": "rps 2.1's example scripts: rps 2.1 (cvxopt) beside `qrts-swarm rps` (OSQP), whole "
+                             "process wall time, end state, errors", "cases": []}
+    rps2 = rps2_python()
+    if rps2 is None:
+        result["note"] = "no rps 2.1 environment (.venv-rps2 or QRTS_RPS2_PYTHON): see .ci/run"
+        return result
+    result["note"] = (f"seed {SEED}; headless (figure built, not redrawn) and unthrottled on both sides; end state "
+                      f"matches if every robot ends within {MATCH_DISTANCE} m of its rps 2.1 position")
+    for script in example_scripts():
+        result["cases"].append(compare_script(script, rps2))
+    return result
+
+
+def format_case(case: dict) -> str:
+    diff = case["max_position_difference_m"]
+    return (f"  {case['script']:<58} ours {case['ours_s']:7.1f} s  rps {case['rps_s']:7.1f} s  "
+            f"ratio {case['ratio']:.1f}x  end {'same' if case['end_state_match'] else 'DIFFERS'} "
+            f"({'-' if diff is None else f'{diff:.3f} m'})  iterations {case['iterations']['ours']}/"
+            f"{case['iterations']['rps']}  errors ours {case['errors']['ours'] or 'none'} rps "
+            f"{case['errors']['rps'] or 'none'}  runs {case['ours_run']}/{case['rps_run']}")

@@ -1,0 +1,112 @@
+"""Run an unmodified rps script on the drop-in: `rps.*` imports resolve to qrts_swarm.robotarium.*.
+
+    run_script(Path("go_to_point_si.py"), args=[], seed=1, figure=False, real_time=False)
+    end_state()   # the last Robotarium's poses, iterations, errors
+
+A meta-path finder answers every `rps` and `rps.X` import with this package's module of the same
+path (rps.robotarium -> qrts_swarm.robotarium.robotarium, rps.utilities.misc -> ...utilities.misc).
+A module the drop-in does not offer is loaded from the script's own rps tree when the script lives in
+one (rps 2.1's examples import rps.examples....uni_ekf); else the import fails naming the module.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.abc
+import importlib.util
+import json
+import random
+import runpy
+import sys
+from pathlib import Path
+
+import numpy as np
+
+PACKAGE = "qrts_swarm.robotarium"
+
+
+class NotOffered(ImportError):
+    """An rps module the drop-in does not provide (and the script's rps tree does not either)."""
+
+
+class _Alias(importlib.abc.Loader):
+    def __init__(self, target: str):
+        self.target = target
+
+    def create_module(self, spec):
+        return importlib.import_module(self.target)
+
+    def exec_module(self, module):
+        pass  # the target module ran when it was imported
+
+
+class RpsFinder(importlib.abc.MetaPathFinder):
+    """`rps[.X]` -> qrts_swarm.robotarium[.X]; else the file under rps_root (the script's rps tree), if any."""
+
+    def __init__(self, rps_root: Path | None):
+        self.rps_root = rps_root
+
+    def find_spec(self, fullname, path=None, target=None):
+        if fullname != "rps" and not fullname.startswith("rps."):
+            return None
+        ours = PACKAGE + fullname[3:]
+        if _offered(ours):
+            spec = importlib.util.spec_from_loader(fullname, _Alias(ours), is_package=hasattr(
+                importlib.import_module(ours), "__path__"))
+            return spec
+        if self.rps_root is not None:
+            base = self.rps_root.joinpath(*fullname.split(".")[1:])
+            if (base / "__init__.py").exists():
+                return importlib.util.spec_from_file_location(fullname, base / "__init__.py",
+                                                              submodule_search_locations=[str(base)])
+            if base.with_suffix(".py").exists():
+                return importlib.util.spec_from_file_location(fullname, base.with_suffix(".py"))
+        raise NotOffered(f"{fullname} is not offered by the qrts-swarm drop-in (qrts_swarm.robotarium); "
+                         f"run this script under rps 2.1 itself")
+
+
+def _offered(name: str) -> bool:
+    try:
+        return importlib.util.find_spec(name) is not None
+    except ModuleNotFoundError:  # a parent is not ours either
+        return False
+
+
+def _rps_root(script: Path) -> Path | None:
+    """The `rps` folder the script lives in (rps 2.1's examples do), or None."""
+    for parent in script.resolve().parents:
+        if parent.name == "rps":
+            return parent
+    return None
+
+
+def end_state() -> dict:
+    """The last Robotarium's final poses, iteration count and error counts (for --record)."""
+    from qrts_swarm.robotarium.robotarium_abc import ARobotarium
+
+    r = ARobotarium.last_created
+    if r is None:
+        return {"poses": None, "iterations": 0, "errors": {}}
+    return {"poses": np.asarray(r._poses).tolist(), "iterations": int(getattr(r, "_iteration", 0)),
+            "errors": {k: int(v) for k, v in getattr(r, "_errors", {}).items()}}
+
+
+def run_script(script: Path, args: list[str], seed: int | None, figure: bool, real_time: bool) -> None:
+    """Run script as __main__ with the rps imports redirected; figure False: Agg, built but never redrawn;
+    real_time False: no throttle; seed: Python's random and numpy's global generator seeded first."""
+    if not figure:
+        import matplotlib
+
+        matplotlib.use("Agg")
+    from qrts_swarm.robotarium.robotarium import Robotarium
+
+    Robotarium.REDRAW, Robotarium.REAL_TIME = figure, real_time
+    for name in [m for m in sys.modules if m == "rps" or m.startswith("rps.")]:
+        del sys.modules[name]  # an installed rps (the PyPI one) must not answer
+    sys.meta_path.insert(0, RpsFinder(_rps_root(script)))
+    if seed is not None:
+        random.seed(seed)
+        np.random.seed(seed)
+    sys.argv = [str(script), *args]
+    sys.path.insert(0, str(script.resolve().parent))
+    runpy.run_path(str(script), run_name="__main__")
