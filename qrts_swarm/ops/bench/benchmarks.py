@@ -451,6 +451,14 @@ def _outcomes(case: dict) -> str:
     return " ".join(f"{k}={v}" for k, v in outcomes.items() if v and k != "calls")
 
 
+@benchmark("rps_scripts")
+def bench_rps_scripts(quick: bool) -> dict:
+    """rps 2.1's example scripts under rps 2.1 and through `qrts-swarm rps`, side by side (ops/bench/rps_scripts.py)."""
+    from qrts_swarm.ops.bench.rps_scripts import compare_examples
+
+    return compare_examples(quick)
+
+
 def format_report(report: dict) -> str:
     """A plain-text table of a report (for humans; scripts read the JSON)."""
     m = report["machine"]
@@ -461,7 +469,11 @@ def format_report(report: dict) -> str:
         if "note" in result:
             lines.append(f"  note: {result['note']}")
         for case in result["cases"]:
-            if "ours" in case:
+            if "script" in case:
+                from qrts_swarm.ops.bench.rps_scripts import format_case
+
+                lines.append(format_case(case))
+            elif "ours" in case:
                 o, t = case["ours"], case["theirs"]
                 lines.append(f"  N={case['robots']:>3}  ours {o['median']:9.1f} [{o['min']:.1f}-{o['max']:.1f}]  "
                              f"rps {t['median']:9.1f} [{t['min']:.1f}-{t['max']:.1f}] {case['unit']}  "
