@@ -119,6 +119,12 @@ SCHEMAS: dict[str, Schema] = {
         "agent": Spec("id"),
         "states": _STATES,
         "values": _VALUES,
+        # aggregation "relay": rows of other agents' tables the sender forwards, each with its origin agent
+        # and origin tick (all four or none; docs/bus.md)
+        "relay_origins": Spec("ids", length="r", optional=True),
+        "relay_states": Spec("array", 0, N_STATES - 1, shape=("r",), dtype="<i4", optional=True),
+        "relay_values": Spec("array", shape=("r", N_ACTIONS), dtype="<f8", q_bounded=True, optional=True),
+        "relay_ticks": Spec("array", 0, MAX_INT, shape=("r",), dtype="<i8", optional=True),
     }, id_field="agent"),
     "qsw_rows": Schema({
         "tick": _TICK,

@@ -4,7 +4,8 @@ message of the bus engine made explicit so that the link model (core/links.py) a
     views = create_views(cfg, q_local)
     views.update(tick, changed, poses)    # after the eq. 2 updates of tick t, before the decisions
     views.view                            # (A, S, 3): agent i decides on views.view[i]
-    views.global_table()                  # eq. 3 over every agent's table (what summary.json hashes)
+    views.global_table()                  # the swarm table summary.json hashes: the coordinator's Q_sw, or
+                                          # (p2p, relay, independent) eq. 3 over every agent's table
 
 coordinator: agent i's `q_rows` t reach the coordinator (its copy of each agent's rows) at tick
 t + delay; it publishes the Q_sw rows that changed (`qsw_rows` t), which agent j applies at tick t + lag.
@@ -53,6 +54,10 @@ class CoordinatorViews:
         self.to_coordinator, self.to_agents = _Due(links.cfg.delay), _Due(links.lag)
         self.agents = np.arange(self.n)
 
+    def global_table(self) -> np.ndarray:
+        """The coordinator's Q_sw: under loss or delay it is not eq. 3 over the final tables (the bus's is not either)."""
+        return self.q_swarm.copy()
+
     def update(self, tick: int, changed: np.ndarray, poses: np.ndarray) -> None:
         senders = (changed >= 0).nonzero()[0]
         rows = changed[senders]
@@ -71,9 +76,6 @@ class CoordinatorViews:
             sent, (rows, values) = due
             receivers = self.agents[self.links.delivered(COORDINATOR, self.agents, "qsw_rows", sent)]
             self.view[receivers[:, None], rows] = values
-
-    def global_table(self) -> np.ndarray:
-        return swarm_aggregate(self.q_local)
 
 
 class PeerViews:

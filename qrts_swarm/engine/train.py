@@ -41,7 +41,7 @@ class TrainResult:
 
     config: Config
     q_local: np.ndarray  # (A, S, 3) each agent's table
-    q_swarm: np.ndarray  # (S, 3) the swarm table (eq. 3 over q_local)
+    q_swarm: np.ndarray  # (S, 3) the swarm table: the coordinator's Q_sw, else eq. 3 over q_local
     rewards: np.ndarray  # (T, A) recorded reward of every agent every tick
     inside: np.ndarray  # (T, A) bool, agent inside the track
     avoiding: np.ndarray  # (T, A) bool, agent handed to collision avoidance

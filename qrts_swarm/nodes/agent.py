@@ -4,7 +4,8 @@
 
 One tick t, as engine.train does it for every agent at once: observe (eq. 2 update with the current
 Q_sw view) -> `q_rows` t -> wait at the barrier for the rows of tick t (nodes/sharing.py: the
-coordinator's `qsw_rows`, or every live listed peer's `q_rows`, or nothing when independent) ->
+coordinator's `qsw_rows`, or every live listed peer's `q_rows`, or nothing when independent; rows of
+tick t - lag under the link model's delay or staleness) ->
 decide -> `act` t (with the recorded reward). A learner that does not decide at t (holding its
 action, or avoiding) does not read the view there: it sends `act` t before that wait, not after.
 Metrics carry a digest of the view (view_crc at view_tick, every DIGEST_EVERY ticks, the same ticks
@@ -46,7 +47,7 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
     """Run until SIGINT/SIGTERM; returns the ticks this agent took part in."""
     bus = Bus.open(opts, run_id, "agent", agent_id, token=False)
     node = NodeRuntime(bus, out)
-    ticks_done = 0
+    ticks_done, barrier = 0, {}
     try:
         world_starts = WorldStarts(bus)
         membership = Membership(bus, on_change=world_starts)
@@ -67,7 +68,7 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
         q_own, position = learners.q_local[0], {"tick": table_tick}
         bus.serve(keys.q_table(run_id, agent_id), "table",
                   lambda: {"tick": position["tick"], "owner": agent_id, "q": q_own.copy()})
-        share = create_share(cfg.aggregation, bus, membership, agent_id, learners.q_local, q_swarm, peers)
+        share = create_share(cfg, bus, membership, agent_id, learners.q_local, q_swarm, peers)
         bus.declare_token()
 
         def save(tick: int, why: str) -> None:
@@ -79,7 +80,8 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
         log.info("%s: started from %s (tick %d), aggregation %s", agent_id, source, table_tick, cfg.aggregation)
         act_key = keys.act(run_id, agent_id)
         bus.publisher(act_key)
-        lockstep = Lockstep(box, membership, node.stop, deadline_s, world_starts, name=agent_id)
+        lockstep = Lockstep(box, membership, node.stop, deadline_s, world_starts, name=agent_id, lag=share.lag)
+        slot = agent_index(agent_id)
         metrics = _Metrics(node, cfg, learners, share, lockstep, table_tick)
         episode = None
         node.loop_started()
@@ -95,6 +97,9 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
                 learners.reset_episode()
                 episode = message["episode"]
             share.begin(message, lockstep)
+            if slot in share.links.replaced(t, cfg.agents):  # churn: a new learner takes this robot
+                learners.replace(np.arange(1))
+                log.info("%s: replaced by a new learner at tick %d (churn)", agent_id, t)
             changed = learners.observe(message["distances"][me:me + 1], message["inside"][me:me + 1],
                                        message["nearby"][me:me + 1], share.view)
             share.send_own(t, NO_ROWS if changed[0] < 0 else changed)
@@ -110,8 +115,9 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
                 save(t + 1, "periodic")
             metrics.tick(t, message["training"])
         save(position["tick"], "exit")
+        barrier = {"missed": lockstep.missed, "late": lockstep.late, "skipped": share.skipped, "resyncs": share.resyncs}
     finally:
-        node.finish({"ticks": ticks_done})
+        node.finish({"ticks": ticks_done, **barrier})
     return ticks_done
 
 
@@ -201,7 +207,7 @@ def _catch_up(bus: Bus, agent_id: str, q_checkpoint: np.ndarray, checkpoint_tick
 
 
 def _peer_tables(bus: Bus, agent_id: str, cfg: Config) -> dict[str, np.ndarray]:
-    if cfg.aggregation != "p2p":
+    if cfg.aggregation not in ("p2p", "relay"):
         return {}
     replies = bus.get(keys.q_table_all(bus.run_id), "table", timeout=2.0)
     return {m["owner"]: np.array(m["q"]) for _, m in replies if m["owner"] != agent_id}

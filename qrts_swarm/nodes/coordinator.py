@@ -2,8 +2,9 @@
 
     qrts-swarm coordinator --run R --out DIR --config DIR/run.json --connect tcp/127.0.0.1:PORT
 
-Tick t: wait at the barrier for `q_rows` t from every live agent listed in `tick` t (deadline),
-recompute the changed Q_sw rows, publish `qsw_rows` t (always one message: the agents' barrier). A
+Tick t: wait at the barrier for `q_rows` t - delay from every live agent listed in `tick` t - delay whose
+message the link model delivers (core/links.py; a dropped one is ignored and never waited for), recompute
+the changed Q_sw rows, publish `qsw_rows` t (always one message: the agents' barrier). A
 departed agent's rows stay in Q_sw; late rows still count, folded into the next tick's refresh.
 Answers `qsw/table` (warm start of a late agent; `tick` = ticks folded in) and `qsw/member/<id>`
 (a restarted agent's rows published after its checkpoint), and checkpoints Q_sw and the member
@@ -17,10 +18,11 @@ from pathlib import Path
 
 from qrts_swarm.bus import Bus, Inbox, Membership, SessionOptions, keys
 from qrts_swarm.core.config import Config
+from qrts_swarm.core.links import COORDINATOR, LinkModel
 from qrts_swarm.core.qrts import MemberTables
 from qrts_swarm.engine import rundir
 from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S, Lockstep, WorldStarts
-from qrts_swarm.nodes.run_config import from_member, run_q_bound
+from qrts_swarm.nodes.run_config import agent_index, from_member, run_q_bound
 from qrts_swarm.nodes.runtime import CHECKPOINT_EVERY, NodeRuntime, table_digest
 
 log = logging.getLogger("qrts_swarm.nodes.coordinator")
@@ -52,13 +54,22 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
                         "run_id": run_id, "tick": folded["tick"], "members": list(swarm.ids), "source": why},
                         q_local=swarm.members().copy(), keep_previous=True)
 
+        links = LinkModel(cfg.links, cfg.seed)
+        delay = cfg.links.delay
+
+        def delivered(agent: str, tick: int) -> bool:
+            return links.lossless or bool(links.delivered(agent_index(agent), COORDINATOR, "q_rows", tick)[0])
+
         def apply(rows: dict, on_time: bool) -> bool:  # a late row still counts
+            if not delivered(rows["agent"], rows["tick"]):
+                return True  # lost on its link: heard, not used
             if not from_member(bus, membership, rows["agent"], swarm.index):
                 return False
             swarm.set_rows(rows["agent"], rows["states"], rows["values"])
             return True
 
-        lockstep = Lockstep(box, membership, node.stop, deadline_s, world_starts, name="coordinator")
+        lockstep = Lockstep(box, membership, node.stop, deadline_s, world_starts, name="coordinator", lag=delay)
+        listed: dict[int, list[str]] = {}  # tick -> its members, for the rows of tick - delay
         first_tick = True
         node.loop_started()
         while not node.stop.is_set():
@@ -66,10 +77,14 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             if message is None:
                 continue
             t = message["tick"]
-            waiting = _start_tick(bus, swarm, lockstep, message, apply, restored if first_tick else None)
+            listed[t] = message["agents"]
+            listed.pop(t - delay - 1, None)
+            sent = t - delay
+            waiting = {a for a in listed.get(sent, []) if delivered(a, sent)}
+            _start_tick(bus, swarm, lockstep, message, apply, sent, waiting, restored if first_tick else None)
             first_tick = False
             # slack 1: agents that do not decide at t act before our rows, so tick t + 1 may come first
-            lockstep.wait(t, waiting, "agent", apply, slack=1)
+            lockstep.wait(sent, waiting, "agent", apply, slack=1 + delay)
             with swarm.lock:
                 changed = swarm.refresh()
                 folded["tick"] = t + 1
@@ -127,24 +142,22 @@ def _from_checkpoint(bus: Bus, swarm: MemberTables, out: Path | None) -> dict[st
     return sources
 
 
-def _start_tick(bus: Bus, swarm: MemberTables, lockstep: Lockstep, message: dict, apply,
-                restored: dict[str, list[str]] | None) -> set[str]:
-    """Tick t begins: every listed agent is a member, the rows kept for t are in; a member this process holds
-    no table of (every member, on the first tick: `restored` is given then) is adopted whole. Returns the
-    agents whose rows of t are still awaited."""
+def _start_tick(bus: Bus, swarm: MemberTables, lockstep: Lockstep, message: dict, apply, sent: int,
+                waiting: set[str], restored: dict[str, list[str]] | None) -> None:
+    """Tick t begins: every listed agent is a member, the rows kept for tick `sent` (t - delay) are in (ticking
+    their senders off `waiting`); a member this process holds no table of (every member, on the first tick:
+    `restored` is given then) is adopted whole."""
     t = message["tick"]
     newcomers = [a for a in message["agents"] if restored is not None or a not in swarm.index]
     for agent in message["agents"]:
         swarm.add(agent)
-    waiting = set(message["agents"])
-    lockstep.apply_kept(t, apply, waiting)
+    lockstep.apply_kept(sent, apply, waiting)
     if t > 0 and newcomers:  # after the kept rows: a member's own table is newer than any row of it
         answered = _adopt(bus, swarm, newcomers)  # mid-run: a (re)started coordinator or a late member
         if restored is not None:
             restored["query"] = answered
     if restored:
         log.info("coordinator: rebuilt Q_sw from %s", restored)
-    return waiting
 
 
 def _adopt(bus: Bus, swarm: MemberTables, agents: list[str]) -> list[str]:

@@ -1,8 +1,8 @@
 """The lockstep barrier every node waits at: one object over an inbox, the membership and a deadline.
 
-    lockstep = Lockstep(box, membership, node.stop, deadline_s, world_starts)
+    lockstep = Lockstep(box, membership, node.stop, deadline_s, world_starts, lag=0)
     message = lockstep.next_tick(apply)                 # agents, coordinator: the next `tick`, in order
-    lockstep.barrier(t, waiting, "agent", apply)         # every live sender's message of tick t
+    lockstep.barrier(t - lag, waiting, "agent", apply)   # every live sender's message of tick t - lag
 
 What a barrier waits for: every live sender's message of tick t (a sender whose token vanished is
 no longer waited for), or the deadline (the silent senders are counted in `missed` and kept in
@@ -10,7 +10,8 @@ no longer waited for), or the deadline (the silent senders are counted in `misse
 realtime clock), or the node's stop. Messages of ticks not reached yet are kept aside and applied
 when their tick comes (at most one per kind, sender and tick, and no further than `keep_ahead` ticks
 ahead: a flood of future or duplicate messages is dropped and counted in `dropped`, so memory stays
-bounded); messages of older ticks are applied at once and counted in `late`.
+bounded); messages of older ticks are applied at once and counted in `late`. With `lag` L (the link
+model's delay or staleness) a message of tick u is used at tick u + L, so it is kept until then.
 `apply(message, on_time)` returns False for a message it refused (counted by the bus), which then
 ticks nobody off; `on_time` is True for the first message of tick t from a sender still waited for.
 """
@@ -57,9 +58,10 @@ class Lockstep:
     """Ticks in order and the per-tick barrier over one inbox (see the module docstring)."""
 
     def __init__(self, box: Inbox, membership: Membership, stop: threading.Event, deadline_s: float,
-                 world_starts: WorldStarts | None = None, name: str = "node", keep_ahead: int = KEEP_AHEAD):
+                 world_starts: WorldStarts | None = None, name: str = "node", keep_ahead: int = KEEP_AHEAD,
+                 lag: int = 0):
         self.box, self.membership, self.stop, self.deadline_s = box, membership, stop, deadline_s
-        self.name, self.keep_ahead = name, keep_ahead
+        self.name, self.keep_ahead, self.lag = name, keep_ahead + lag, lag
         self.current = -1  # the newest tick handed out by next_tick
         self.kept: dict[tuple, Message] = {}  # messages of ticks not reached yet, by (kind, sender, tick)
         self.dropped = 0  # messages too far ahead, or duplicates of a kept one
@@ -93,8 +95,8 @@ class Lockstep:
         return message
 
     def _take(self, message: Message, apply: Apply) -> None:
-        if message["tick"] > self.current:
-            self._keep(message, self.current)
+        if message["tick"] > self.current - self.lag:
+            self._keep(message, self.current - self.lag)
         else:  # after its tick's barrier: still applied (an agent's own rows come back here too)
             apply(message, False)
 
@@ -118,16 +120,17 @@ class Lockstep:
                 waiting.discard(sender(message))
 
     def barrier(self, tick: int, waiting: set[str], role: str, apply: Apply, *, slack: int = 0,
-                until: float | None = None) -> set[str]:
+                until: float | None = None, grace_s: float | None = None) -> set[str]:
         """apply_kept(tick) then wait(tick): returns the senders still missing (empty when complete)."""
         self.apply_kept(tick, apply, waiting)
-        return self.wait(tick, waiting, role, apply, slack=slack, until=until)
+        return self.wait(tick, waiting, role, apply, slack=slack, until=until, grace_s=grace_s)
 
     def wait(self, tick: int, waiting: set[str], role: str, apply: Apply, *, slack: int = 0,
-             until: float | None = None) -> set[str]:
+             until: float | None = None, grace_s: float | None = None) -> set[str]:
         """Wait for a message of `tick` from every sender in `waiting` that is alive in `role` (see the module
-        docstring); `slack` = how many ticks ahead the world may be (1: this node's own answer is out)."""
-        deadline = time.monotonic() + self.deadline_s
+        docstring); `slack` = how many ticks ahead the world may be (1: this node's own answer is out);
+        `grace_s` replaces the deadline (staleness: a row already K ticks old is not waited for long)."""
+        deadline = time.monotonic() + (self.deadline_s if grace_s is None else grace_s)
         next_check = time.monotonic() + POLL_S
         while waiting and not self.stop.is_set():
             now = time.monotonic()
@@ -140,8 +143,9 @@ class Lockstep:
                 next_check = time.monotonic() + POLL_S
                 waiting &= set(self.membership.ids(role))
                 if waiting and until is None and time.monotonic() > deadline:
-                    log.warning("%s: tick %d: nothing from %s within %.1f s", self.name, tick, sorted(waiting),
-                                self.deadline_s)
+                    if grace_s is None:
+                        log.warning("%s: tick %d: nothing from %s within %.1f s", self.name, tick, sorted(waiting),
+                                    self.deadline_s)
                     return self._missing(waiting)
         return waiting
 

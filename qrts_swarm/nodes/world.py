@@ -29,6 +29,7 @@ import numpy as np
 from qrts_swarm.bus import Bus, Inbox, Membership, SessionOptions, keys
 from qrts_swarm.core.config import Config
 from qrts_swarm.core.dynamics import Violations
+from qrts_swarm.core.links import in_range
 from qrts_swarm.core.qrts import MEMBER_CAPACITY
 from qrts_swarm.core.state import STRAIGHT
 from qrts_swarm.core.streams import world_rng
@@ -192,9 +193,8 @@ class _Robots:
         idx = np.fromiter((self.robots[a] for a in self.members), dtype=np.int64, count=len(self.members))
         fields = dict(tick=tick, episode=episode, training=True, agents=self.members, distances=obs.distances[idx],
                       inside=obs.inside[idx], nearby=obs.nearby[idx], poses=obs.poses[:, idx])
-        if cfg.aggregation == "p2p" and cfg.comm_range > 0:
-            xy = fields["poses"][:2]  # the same in-range rule as engine.train.SwarmTable
-            fields["in_range"] = np.hypot(xy[0][:, None] - xy[0], xy[1][:, None] - xy[1]) <= cfg.comm_range
+        if cfg.aggregation in ("p2p", "relay") and cfg.links.comm_range > 0:
+            fields["in_range"] = in_range(fields["poses"], cfg.links.comm_range)  # the in-process engine's rule
         return fields, idx
 
 

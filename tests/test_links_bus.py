@@ -1,0 +1,140 @@
+"""The link model on the bus: real processes on 127.0.0.1 under a fault schedule end with the in-process
+engine's tables, never wait on a row the model dropped, and the relay's forwarded rows stay bounded.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from qrts_swarm.bus import Bus, Inbox, SessionOptions
+from qrts_swarm.bus.codec import Rejected, decode, encode
+from qrts_swarm.bus.membership import Membership
+from qrts_swarm.core.config import Config, LinkConfig
+from qrts_swarm.core.state import N_STATES
+from qrts_swarm.engine import rundir
+from qrts_swarm.engine.train import train
+from qrts_swarm.nodes.lockstep import Lockstep
+from qrts_swarm.nodes.run_config import run_q_bound
+from qrts_swarm.nodes.sharing import create_share
+from processes import processes_with  # tests/processes.py
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def _bus_run(out: Path, cfg: Config, *extra: str) -> dict:
+    config = out.parent / f"{out.name}.json"
+    rundir.write_json(config, {"aggregation": cfg.aggregation, "links": cfg.to_dict()["links"]})
+    try:
+        done = subprocess.run([sys.executable, "-m", "qrts_swarm", "run", "--engine", "bus", "--config", str(config),
+                               "--agents", str(cfg.agents), "--episodes", str(cfg.episodes), "--iterations",
+                               str(cfg.iterations), "--seed", str(cfg.seed), "--out", str(out), "--quiet", *extra],
+                              capture_output=True, timeout=100)
+        assert done.returncode == 0, done.stdout.decode()[-2000:] + done.stderr.decode()[-2000:]
+    finally:
+        for pid in processes_with(str(out)):
+            subprocess.run(["kill", "-9", str(pid)], check=False)
+    return json.loads((out / "summary.json").read_text())
+
+
+def _agents(out: Path) -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted((out / "nodes").glob("agent-*.json"))]
+
+
+SCHEDULES = {
+    "coordinator, 30 % loss and churn": Config(aggregation="coordinator",
+                                               links=LinkConfig(loss=0.3, churn_every=100)),
+    "p2p, 30 % loss and churn": Config(aggregation="p2p", links=LinkConfig(loss=0.3, churn_every=100)),
+    "relay, 30 % loss, 0.5 m range and a partition": Config(aggregation="relay", links=LinkConfig(
+        loss=0.3, comm_range=0.5, partitions=({"from": 50, "until": 200, "groups": [[0], [1, 2]]},))),
+    "coordinator, delay 2": Config(aggregation="coordinator", links=LinkConfig(delay=2)),
+}
+
+
+@pytest.mark.parametrize("name", SCHEDULES)
+def test_a_bus_run_under_a_fault_schedule_ends_with_its_in_process_twins_tables(tmp_path, name):
+    cfg = SCHEDULES[name].replace(agents=3, episodes=2, iterations=150, seed=11)
+    summary = _bus_run(tmp_path / "bus", cfg)
+    reference = train(cfg)
+    assert summary["q_local_sha256"] == [rundir.q_swarm_sha256(q) for q in reference.q_local]
+    assert summary["q_swarm_sha256"] == rundir.q_swarm_sha256(reference.q_swarm)
+    lossless = train(cfg.replace(links=LinkConfig()))
+    assert not np.array_equal(lossless.q_local, reference.q_local)  # the schedule changed what was learned
+    assert summary["deadline_misses"] == 0 and all(a["missed"] == 0 for a in _agents(tmp_path / "bus"))
+
+
+@pytest.mark.parametrize("staleness", [0, 1])
+def test_no_barrier_waits_for_a_row_the_link_model_dropped(tmp_path, staleness):
+    """With a 30 s deadline, one wait on a dropped row would cost 30 s (staleness 0: a deadline miss) or be
+    skipped after the grace (staleness 1: counted in `skipped`); neither happens, and the tables are exact."""
+    cfg = Config(agents=3, episodes=1, iterations=300, seed=4, aggregation="p2p",
+                 links=LinkConfig(loss=0.3, staleness=staleness))
+    summary = _bus_run(tmp_path / "bus", cfg, "--deadline", "30")
+    agents = _agents(tmp_path / "bus")
+    assert [a["missed"] for a in agents] == [0, 0, 0] and [a["skipped"] for a in agents] == [0, 0, 0]
+    assert summary["q_local_sha256"] == [rundir.q_swarm_sha256(q) for q in train(cfg).q_local]
+    assert summary["wall_s"] < 30  # no deadline ran out
+
+
+# ---- the relay's forwarded rows, on a real session: bounded like a peer's own -------------------------
+
+@pytest.fixture
+def relay_share():
+    cfg = Config(agents=3, aggregation="relay")
+    bus = Bus.open(SessionOptions(mode="peer"), "rrelay", "agent", "a0", q_bound=run_q_bound(cfg), token=False)
+    membership = Membership(bus)
+    q = np.zeros((1, N_STATES, 3))
+    share = create_share(cfg, bus, membership, "a0", q, None, {})
+    lockstep = Lockstep(Inbox(), membership, threading.Event(), 0.1)
+    share.begin({"tick": 10, "agents": ["a0", "a1", "a2"]}, lockstep)
+    yield cfg, bus, share, q
+    bus.close()
+
+
+def _rows(bound: float, **relay) -> dict:
+    message = dict(tick=10, agent="a1", states=np.zeros(0, dtype=np.int64), values=np.zeros((0, 3)), **relay)
+    return decode("q_rows", encode("q_rows", **message), key_id="a1", q_bound=bound)
+
+
+def _relay(origins, states, values, ticks) -> dict:
+    return dict(relay_origins=origins, relay_states=np.array(states), relay_values=np.array(values, dtype=float),
+                relay_ticks=np.array(ticks))
+
+
+def test_relayed_rows_beyond_the_q_bound_are_refused_by_the_codec(relay_share):
+    cfg, bus, share, _ = relay_share
+    bound = run_q_bound(cfg)
+    with pytest.raises(Rejected, match="out_of_range"):
+        _rows(bound, **_relay(["a2"], [3], [[bound * 1.01, 0, 0]], [9]))
+
+
+def test_forged_relayed_rows_are_counted_and_cannot_outlive_the_origins_next_row(relay_share):
+    cfg, bus, share, q = relay_share
+    bound = run_q_bound(cfg)
+    share.apply(_rows(bound, **_relay(["a2"], [3], [[5.0, 0, 0]], [11])), True)  # newer than the message
+    share.apply(_rows(bound, **_relay(["x9"], [3], [[5.0, 0, 0]], [9])), True)  # not a member
+    partial = _rows(bound)
+    partial["relay_origins"] = ["a2"]
+    share.apply(partial, True)
+    q[0, 3] = (1.0, 0, 0)
+    share.send_own(10, np.array([3]))
+    share.apply(_rows(bound, **_relay(["a0"], [3], [[5.0, 0, 0]], [9])), True)  # this agent's own rows
+    share.swarm.refresh()
+    rejected = bus.stats()["rejected"]
+    assert rejected.get("future_tick") == 1 and rejected.get("unknown_sender") == 1 and rejected.get("missing_field") == 1
+    assert share.swarm.table_of("a0")[3, 0] == 1.0 and share.view[3, 0] == 1.0
+    share.apply(_rows(bound, **_relay(["a2"], [4], [[-bound, 0, 0]], [8])), True)  # a forged, in-bound row of a2
+    share.swarm.refresh()
+    assert share.view[4, 0] == -bound  # eq. 3 takes it: a member's id is not authenticated (docs/security.md)
+    genuine = decode("q_rows", encode("q_rows", tick=10, agent="a2", states=np.array([4]), values=np.array([[0.5, 0, 0]])),
+                     key_id="a2", q_bound=bound)
+    share.apply(genuine, True)
+    share.apply(_rows(bound, **_relay(["a2"], [4], [[-bound, 0, 0]], [8])), True)  # the forgery again: older now
+    share.swarm.refresh()
+    assert share.view[4, 0] == 0.5
