@@ -90,6 +90,7 @@ class PeerViews:
         self.view = swarm_aggregate(self.copies.swapaxes(0, 1))  # (A, S, 3): eq. 3 over origins
         self.in_flight = _Due(links.lag)
         self.forward = (NONE, NONE, NONE)  # (holder, origin, state) accepted at the last delivery (relay)
+        self.everyone = np.ones((self.n, self.n), dtype=bool)  # unlimited range: one matrix for the whole run
 
     def _message_rows(self, tick: int, senders: np.ndarray, rows: np.ndarray):
         """The rows every agent sends at `tick`, flat: (sender, origin, state, values (K, 3), origin tick)."""
@@ -113,7 +114,8 @@ class PeerViews:
         self.copies[senders, senders, rows] = self.q_local[senders, rows]  # own rows: at once
         self.ticks[senders, senders, rows] = tick
         touched = [(senders, rows)]
-        self.in_flight.push(tick, (self._message_rows(tick, senders, rows), in_range(poses, self.comm_range)))
+        reach = self.everyone if self.comm_range <= 0 else in_range(poses, self.comm_range)
+        self.in_flight.push(tick, (self._message_rows(tick, senders, rows), reach))
         due = self.in_flight.pop(tick)
         accepted = (NONE, NONE, NONE)
         if due is not None:
@@ -138,7 +140,7 @@ class PeerViews:
             k, receiver = k[kept], receiver[kept]
         newer = origin_tick[k] > self.ticks[receiver, origin[k], state[k]]
         k, receiver = k[newer], receiver[newer]
-        if k.size > 1:  # one row per (receiver, origin, state): the newest (relayed copies may repeat one)
+        if self.relay and k.size > 1:  # one row per (receiver, origin, state): the newest (relayed copies repeat)
             order = np.lexsort((origin_tick[k], state[k], origin[k], receiver))
             k, receiver = k[order], receiver[order]
             key = (receiver * self.n + origin[k]) * self.copies.shape[2] + state[k]

@@ -109,6 +109,12 @@ class Lockstep:
             return
         self.kept[key] = message
 
+    def _overtaken(self, waiting: set[str], tick: int) -> bool:
+        """True if every sender still awaited at `tick` has a later message kept: one publisher's messages
+        arrive in order, so the awaited one was lost (the staleness barrier stops waiting for it)."""
+        later = {sender(m) for (_, _, t), m in self.kept.items() if t > tick}
+        return waiting <= later
+
     def apply_kept(self, upto: int, apply: Apply, waiting: set[str] | None = None) -> None:
         """Apply the kept messages of ticks <= `upto` in arrival order; those of tick `upto` tick their sender
         off `waiting`."""
@@ -129,7 +135,8 @@ class Lockstep:
              until: float | None = None, grace_s: float | None = None) -> set[str]:
         """Wait for a message of `tick` from every sender in `waiting` that is alive in `role` (see the module
         docstring); `slack` = how many ticks ahead the world may be (1: this node's own answer is out);
-        `grace_s` replaces the deadline (staleness: a row already K ticks old is not waited for long)."""
+        `grace_s` replaces the deadline, and the wait also ends once every awaited sender's later message is in
+        (staleness: a row already K ticks old is not waited for long)."""
         deadline = time.monotonic() + (self.deadline_s if grace_s is None else grace_s)
         next_check = time.monotonic() + POLL_S
         while waiting and not self.stop.is_set():
@@ -138,6 +145,8 @@ class Lockstep:
                 return waiting
             item = self.box.get(POLL_S if until is None else max(0.0, min(POLL_S, until - now)))
             if item is not None and self._moved_on(item[1], tick, waiting, apply, slack):
+                return self._missing(waiting)
+            if grace_s is not None and waiting and self._overtaken(waiting, tick):
                 return self._missing(waiting)
             if item is None or time.monotonic() >= next_check:  # on a timer too: a flood must not hide the deadline
                 next_check = time.monotonic() + POLL_S
