@@ -135,6 +135,25 @@ def test_an_unmodified_example_reaches_rps_2_1s_end_state_and_report(tmp_path):
     assert report and all(line in ours.stdout for line in report)  # rps 2.1's verdict, word for word
 
 
+@pytest.mark.parametrize("script", ["go_to_goal/go_to_point_si.py", "sensors/distance_sensor_avoidance.py"])
+def test_with_rps_2_1s_certificates_the_drop_in_retraces_rps_2_1(script, tmp_path):
+    """All but the solver is rps 2.1's: with its cvxopt certificate module in place of OSQP, the drop-in takes
+    rps 2.1's steps. go_to_point_si's charger drive meets deadlock waypoints (rps 2.1 hands isin a boolean
+    mask, so robots 0 and 1 never get one); distance_sensor_avoidance steers on the noisy range sensors."""
+    theirs = subprocess.run([rps2_python(), str(REFERENCE), "--seed", "1", "--record", str(tmp_path / "theirs.json"),
+                             str(EXAMPLES / script)], capture_output=True, text=True, timeout=600, cwd=tmp_path,
+                            env={"MPLBACKEND": "Agg", "PATH": "/usr/bin:/bin"})
+    retrace = subprocess.run([sys.executable, "-m", "qrts_swarm.ops.bench.rps_retrace", "--seed", "1", "--record",
+                              str(tmp_path / "retrace.json"), str(EXAMPLES / script)], capture_output=True, text=True,
+                             timeout=600, cwd=tmp_path)
+    assert theirs.returncode == 0, theirs.stderr[-2000:]
+    assert retrace.returncode == 0, retrace.stderr[-2000:]
+    reference, mine = (json.loads((tmp_path / f"{name}.json").read_text()) for name in ("theirs", "retrace"))
+    assert (mine["drive_iterations"], mine["iterations"]) == (reference["drive_iterations"], reference["iterations"])
+    assert mine["errors"] == reference["errors"]
+    np.testing.assert_allclose(np.array(mine["poses"]), np.array(reference["poses"]), rtol=0, atol=1e-6)
+
+
 def test_rps_imports_resolve_to_the_drop_in_although_the_pypi_rps_is_installed(tmp_path):
     script = tmp_path / "probe.py"
     script.write_text("import rps.robotarium as robotarium\nfrom rps.utilities.barrier_certificates import *\n"

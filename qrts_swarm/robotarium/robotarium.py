@@ -66,6 +66,7 @@ class Robotarium(ARobotarium):
         else:
             self.initialize(initial_conditions)
         self.initializing = False
+        self.drive_iterations = self._iteration  # the charger drive's steps, for --record (rps keeps no such count)
 
     def initialize(self, initial_conditions):
         """Drive to the initial conditions as the Robotarium does (rps 2.1's algorithm, its deadlock waypoints)."""
@@ -98,7 +99,9 @@ class Robotarium(ARobotarium):
         while not at_pose(x, initial_conditions)[0]:
             x = self.get_poses()
             dxu = controller(x, initial_conditions)
-            uninitialised = np.flatnonzero(~at_pose(x, initial_conditions)[1])
+            # rps 2.1 hands isin at_pose's boolean mask, not indices: robots 0 (and 1 once any robot is at
+            # its pose) never get deadlock waypoints; kept, as the verifier's drive and its draws are rps's
+            uninitialised = np.flatnonzero(~np.isin(np.arange(n), at_pose(x, initial_conditions)[1]))
             moved = np.linalg.norm(last_deadlock_poses[:2] - x[:2], axis=0)
             for i in uninitialised:  # per robot, in rps's order: the waypoint draws are sequential
                 if waypointing[i]:

@@ -86,8 +86,9 @@ def end_state() -> dict:
 
     r = ARobotarium.last_created
     if r is None:
-        return {"poses": None, "iterations": 0, "errors": {}}
+        return {"poses": None, "iterations": 0, "drive_iterations": 0, "errors": {}}
     return {"poses": np.asarray(r._poses).tolist(), "iterations": int(getattr(r, "_iteration", 0)),
+            "drive_iterations": int(getattr(r, "drive_iterations", 0)),
             "errors": {k: int(v) for k, v in getattr(r, "_errors", {}).items()}}
 
 

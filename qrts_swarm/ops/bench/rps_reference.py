@@ -18,24 +18,31 @@ import matplotlib
 
 matplotlib.use("Agg")
 import numpy as np  # noqa: E402
-import rps.robotarium  # noqa: E402
-import rps.robotarium_abc  # noqa: E402
 
 created = []
 
 
-def main():
+def parse_arguments():
+    """--seed S --record FILE SCRIPT [ARGS]: this runner's and rps_retrace.py's command line."""
     parser = argparse.ArgumentParser()
     parser.add_argument("--seed", type=int, required=True)
     parser.add_argument("--record", required=True)
     parser.add_argument("script")
     parser.add_argument("args", nargs=argparse.REMAINDER)
-    options = parser.parse_args()
+    return parser.parse_args()
+
+
+def main():
+    import rps.robotarium  # here, not at the top: rps_retrace.py imports parse_arguments without rps 2.1
+    import rps.robotarium_abc
+
+    options = parse_arguments()
     robotarium_init = rps.robotarium.Robotarium.__init__
 
     def init(self, **kwargs):
         created.append(self)
         robotarium_init(self, **{**kwargs, "sim_in_real_time": False})
+        self.drive_iterations = self._iteration  # the charger drive's steps (its __init__ runs the drive)
 
     rps.robotarium.Robotarium.__init__ = init
     rps.robotarium_abc.ARobotarium._draw_robots = lambda self: None
@@ -48,6 +55,7 @@ def main():
         r = created[-1] if created else None
         state = {"poses": None if r is None else np.asarray(r._poses).tolist(),
                  "iterations": 0 if r is None else int(r._iteration),
+                 "drive_iterations": 0 if r is None else int(getattr(r, "drive_iterations", 0)),
                  "errors": {} if r is None else {k: int(v) for k, v in r._errors.items()}}
         with open(options.record, "w") as out:
             json.dump(state, out)
