@@ -12,6 +12,7 @@ import textwrap
 import numpy as np
 import pytest
 
+from qrts_swarm.ops.bench.rps_scripts import RETRACE_DISTANCE
 from rps_envs import RPS2_SOURCE, rps2_python
 
 EXAMPLES = RPS2_SOURCE / "rps" / "examples"
@@ -151,7 +152,7 @@ def test_with_rps_2_1s_certificates_the_drop_in_retraces_rps_2_1(script, tmp_pat
     reference, mine = (json.loads((tmp_path / f"{name}.json").read_text()) for name in ("theirs", "retrace"))
     assert (mine["drive_iterations"], mine["iterations"]) == (reference["drive_iterations"], reference["iterations"])
     assert mine["errors"] == reference["errors"]
-    np.testing.assert_allclose(np.array(mine["poses"]), np.array(reference["poses"]), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.array(mine["poses"]), np.array(reference["poses"]), rtol=0, atol=RETRACE_DISTANCE)
 
 
 def test_rps_imports_resolve_to_the_drop_in_although_the_pypi_rps_is_installed(tmp_path):
