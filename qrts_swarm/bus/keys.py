@@ -87,6 +87,15 @@ def q_table_all(run_id: str) -> str:
     return f"{root(run_id)}/q/*/table"
 
 
+def q_view(run_id: str, agent: str) -> str:
+    """An agent's swarm view (what it decides on): for monitors and the chaos report's knowledge check."""
+    return f"{root(run_id)}/q/{check_id(agent, 'agent id')}/view"
+
+
+def q_view_all(run_id: str) -> str:
+    return f"{root(run_id)}/q/*/view"
+
+
 def qsw(run_id: str) -> str:
     return f"{root(run_id)}/qsw"
 
@@ -149,7 +158,7 @@ def fault_reply(run_id: str, request_id: str) -> str:
 
 @dataclass(frozen=True)
 class ParsedKey:
-    """What a concrete key names: the run, the channel (tick, act, q, q_table, qsw, qsw_table, alive,
+    """What a concrete key names: the run, the channel (tick, act, q, q_table, q_view, qsw, qsw_table, alive,
     metrics, ctl, ctl_reply, fault, fault_reply), and the node id / role / request id it carries."""
 
     run_id: str
@@ -165,6 +174,7 @@ _PARSERS: tuple[tuple[re.Pattern[str], str], ...] = tuple(
         (r"act/(?P<id>[A-Za-z0-9_-]{1,64})", "act"),
         (r"q/(?P<id>[A-Za-z0-9_-]{1,64})", "q"),
         (r"q/(?P<id>[A-Za-z0-9_-]{1,64})/table", "q_table"),
+        (r"q/(?P<id>[A-Za-z0-9_-]{1,64})/view", "q_view"),
         (r"qsw", "qsw"),
         (r"qsw/table", "qsw_table"),
         (r"qsw/member/(?P<id>[A-Za-z0-9_-]{1,64})", "qsw_member"),

@@ -64,6 +64,9 @@ class LinkFault:
             raise ValueError(f"delay_s {self.delay_s!r}: use seconds in [0, 60]")
 
 
+LOCKSTEP_ROLES = ("world", "agent", "coordinator")
+
+
 class TickGuard:
     """The receiver's current tick and the window a tick-stamped message must fall in.
 
@@ -190,7 +193,9 @@ class Bus:
         self.node_id = keys.check_id(node_id)
         self.session = session
         self.q_bound = q_bound
-        self.tick_guard = TickGuard()  # tick/act/q_rows/qsw_rows outside its window are rejected
+        # tick/act/q_rows/qsw_rows outside its window are rejected by the lockstep's nodes; an observer (monitor,
+        # launcher) is not in the lockstep, so a burst after a partition must not hide rows from it
+        self.tick_guard = TickGuard() if role in LOCKSTEP_ROLES else None
         self._lock = threading.Lock()
         self._counts: dict[str, dict[str, list[int]]] = {"in": defaultdict(lambda: [0, 0]),
                                                           "out": defaultdict(lambda: [0, 0])}
@@ -303,7 +308,7 @@ class Bus:
     def _decode(self, kind: str | None, key: str, payload: bytes) -> dict[str, Any] | None:
         try:
             message = decode(kind, payload, key_id=_key_id(key), q_bound=self.q_bound)
-            if message["kind"] in TICK_GUARDED_KINDS:
+            if self.tick_guard is not None and message["kind"] in TICK_GUARDED_KINDS:
                 self.tick_guard.check(message)
         except Rejected as exc:
             self.reject(exc.reason, f"a {kind} payload on {key}: {exc}")

@@ -13,7 +13,7 @@ import click
 from qrts_swarm.cli.common import fail, read_json
 from qrts_swarm.core.tracks import TrackError
 from qrts_swarm.ops.analysis import experiments as ops
-from qrts_swarm.ops.analysis import study
+from qrts_swarm.ops.analysis import resilience, study
 
 
 @click.group()
@@ -78,13 +78,23 @@ for _name, _exp in ops.EXPERIMENTS.items():
 _experiment_command(ops.ALL, "Every experiment above, in parallel workers, largest run first")
 
 
+def _grid_options(out: str, quick_help: str):
+    """The options of a resumable grid command: --quick, --out, --jobs, --dry-run, --quiet."""
+    def decorate(f):
+        for option in reversed([
+                click.option("--quick", is_flag=True, help=quick_help),
+                click.option("--out", type=click.Path(file_okay=False), default=out, show_default=True,
+                             help="Output folder: results.json, the PNGs and runs/ (the same command again resumes)."),
+                _jobs_option,
+                click.option("--dry-run", is_flag=True, help="Print the grid and the estimated wall time; run nothing."),
+                click.option("--quiet", is_flag=True, help="No progress bars: one line per finished run.")]):
+            f = option(f)
+        return f
+    return decorate
+
+
 @experiment.command("study", short_help="The reproduction study: both readings, sharing, certificates, over seeds")
-@click.option("--quick", is_flag=True, help="CI sizes (under 3 minutes on 2 cores), same pipeline.")
-@click.option("--out", type=click.Path(file_okay=False), default="runs/study", show_default=True,
-              help="Output folder: results.json, the PNGs and runs/ (the same command again resumes).")
-@_jobs_option
-@click.option("--dry-run", is_flag=True, help="Print the grid and the estimated wall time; run nothing.")
-@click.option("--quiet", is_flag=True, help="No progress bars: one line per finished run.")
+@_grid_options("runs/study", "CI sizes (under 3 minutes on 2 cores), same pipeline.")
 def experiment_study(quick, out, jobs, dry_run, quiet) -> None:
     """The reproduction study (docs/results.md): the arms of ops/analysis/study.py at 1, 4 and 8 agents over seeds."""
     out_dir = _checked_out(out, jobs)
@@ -101,6 +111,27 @@ def experiment_study(quick, out, jobs, dry_run, quiet) -> None:
                         shlex.quote(str(out_dir)), "--jobs", str(jobs)])
     results = study.run_study(out_dir, quick=quick, jobs=jobs, progress=not quiet, command=command)
     _print_results(results, ("reproduction_arm", "srp_final", "convergence_iteration", "sharing_speedup"), out_dir)
+
+
+@experiment.command("resilience", short_help="Learning through bad links: loss, range, churn, the relay, over seeds")
+@_grid_options("runs/resilience", "CI sizes (about two minutes on 2 cores), same pipeline.")
+def experiment_resilience(quick, out, jobs, dry_run, quiet) -> None:
+    """The resilience grid (docs/resilience.md): ops/analysis/resilience.py's conditions over seeds, in process,
+    then one bus run per mode under 30 % loss beside its in-process twin."""
+    out_dir = _checked_out(out, jobs)
+    protocol = resilience.QUICK if quick else resilience.FULL
+    if dry_run:
+        runs = resilience.plan(protocol)
+        for condition in resilience.conditions(protocol):
+            click.echo(f"{condition.name:>24}: {condition.changes(protocol)}")
+        click.echo(f"{'grid':>24}: {len(runs)} runs ({len(protocol.seeds)} seeds), {sum(s.ticks() for s in runs):,} "
+                   f"ticks, ~{resilience.estimate_resilience_wall_s(protocol, jobs) / 60:,.1f} min with {jobs} "
+                   f"worker(s), then {len(resilience.bus_runs(protocol))} bus runs of {protocol.bus_iterations} ticks")
+        return
+    command = " ".join(["qrts-swarm experiment resilience", *(["--quick"] if quick else []), "--out",
+                        shlex.quote(str(out_dir)), "--jobs", str(jobs)])
+    results = resilience.run_resilience(out_dir, quick=quick, jobs=jobs, progress=not quiet, command=command)
+    _print_results(results, resilience.HEADLINE, out_dir)
 
 
 def _load_results(results_file: str, flag: str = "--results") -> dict[str, Any]:
@@ -122,6 +153,11 @@ def _load_results(results_file: str, flag: str = "--results") -> dict[str, Any]:
 def experiment_report(results_file, paper_run_file, out) -> None:
     """Write the results page (and redraw its figures) from a results.json."""
     results = read_json(results_file, "--results")
+    if isinstance(results, dict) and results.get("schema") == resilience.RESILIENCE_SCHEMA:
+        from qrts_swarm.ops.analysis.resilience_report import write_resilience_report
+
+        click.echo(f"wrote {write_resilience_report(results, Path(out))}")
+        return
     if isinstance(results, dict) and results.get("schema") == study.STUDY_SCHEMA:
         from qrts_swarm.ops.analysis.study_report import write_study_report
 

@@ -12,7 +12,7 @@ import click
 
 from qrts_swarm.cli.common import checked_id, fail
 from qrts_swarm.cli.options import bus_options
-from qrts_swarm.ops.live.faults import CHAOS_KINDS
+from qrts_swarm.ops.live.faults import CHAOS_KINDS, CHAOS_ROLES
 
 RUN_HELP = "Run directory of `qrts-swarm run` (reads run.json), or a run id with --connect."
 SIGNALS = (("kill", "SIGKILL (kill -9)"), ("stop", "SIGSTOP (hang)"), ("cont", "SIGCONT (resume)"))
@@ -250,8 +250,10 @@ for _op, _what in SIGNALS:
 @click.option("--seed", type=click.IntRange(0), default=0, show_default=True, help="Seed of the schedule.")
 @click.option("--kinds", default=",".join(CHAOS_KINDS), show_default=True,
               help="Comma-separated fault kinds to draw from.")
+@click.option("--roles", default=",".join(CHAOS_ROLES), show_default=True,
+              help="Comma-separated roles whose nodes the faults hit.")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as one JSON object.")
-def chaos(run, duration, seed, kinds, as_json, session_options) -> None:
+def chaos(run, duration, seed, kinds, roles, as_json, session_options) -> None:
     """A random (seeded) schedule of faults, each held and healed; a report of what it cost."""
     from qrts_swarm.ops.live.faults import report_json
 
@@ -259,13 +261,16 @@ def chaos(run, duration, seed, kinds, as_json, session_options) -> None:
     unknown = [k for k in chosen if k not in CHAOS_KINDS]
     if unknown or not chosen:
         fail(f"--kinds {kinds}: use some of {', '.join(CHAOS_KINDS)}")
+    hit = tuple(r for r in roles.split(",") if r)
+    if not hit or any(r not in CHAOS_ROLES for r in hit):
+        fail(f"--roles {roles}: use some of {', '.join(CHAOS_ROLES)}")
     with _faults(run, session_options) as faults:
-        report = _ops_call(lambda: faults.chaos(duration, seed, kinds=chosen))
+        report = _ops_call(lambda: faults.chaos(duration, seed, kinds=chosen, roles=hit))
     if as_json:
         click.echo(report_json(report))
         return
     for event in report["faults"]:
         click.echo(f"{event['at_s']:>7.2f}s {event['kind']:<9} {json.dumps({k: v for k, v in event.items() if k not in ('kind', 'at_s')})}")
-    for key in ("faults_applied", "longest_stall_s", "recovery_s_median", "recovery_s_max", "published_rows",
-                "qsw_rows_filled", "knowledge_lost_rows", "agreement"):
+    for key in ("faults_applied", "roles_hit", "longest_stall_s", "recovery_s_median", "recovery_s_max",
+                "published_updates", "knowledge_lost_rows", "agreement"):
         click.echo(f"{key:>20}: {report[key]}")

@@ -69,6 +69,8 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
         bus.serve(keys.q_table(run_id, agent_id), "table",
                   lambda: {"tick": position["tick"], "owner": agent_id, "q": q_own.copy()})
         share = create_share(cfg, bus, membership, agent_id, learners.q_local, q_swarm, peers)
+        bus.serve(keys.q_view(run_id, agent_id), "table",
+                  lambda: {"tick": position["tick"], "owner": agent_id, "q": np.array(share.view).reshape(-1, 3)})
         bus.declare_token()
 
         def save(tick: int, why: str) -> None:

@@ -5,7 +5,8 @@
 Tick t: wait at the barrier for `q_rows` t - delay from every live agent listed in `tick` t - delay whose
 message the link model delivers (core/links.py; a dropped one is ignored and never waited for), recompute
 the changed Q_sw rows, publish `qsw_rows` t (always one message: the agents' barrier). A
-departed agent's rows stay in Q_sw; late rows still count, folded into the next tick's refresh.
+departed agent's rows stay in Q_sw; late rows still count, folded into the next tick's refresh; the
+whole tables of agents whose rows were missed are fetched again at most once per RESYNC_EVERY_S.
 Answers `qsw/table` (warm start of a late agent; `tick` = ticks folded in) and `qsw/member/<id>`
 (a restarted agent's rows published after its checkpoint), and checkpoints Q_sw and the member
 tables to <out>/coordinator.npz.
@@ -14,6 +15,7 @@ tables to <out>/coordinator.npz.
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 
 from qrts_swarm.bus import Bus, Inbox, Membership, SessionOptions, keys
@@ -24,6 +26,7 @@ from qrts_swarm.engine import rundir
 from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S, Lockstep, WorldStarts
 from qrts_swarm.nodes.run_config import agent_index, from_member, run_q_bound
 from qrts_swarm.nodes.runtime import CHECKPOINT_EVERY, NodeRuntime, table_digest
+from qrts_swarm.nodes.sharing import RESYNC_EVERY_S
 
 log = logging.getLogger("qrts_swarm.nodes.coordinator")
 
@@ -69,10 +72,16 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             return True
 
         lockstep = Lockstep(box, membership, node.stop, deadline_s, world_starts, name="coordinator", lag=delay)
+        last_resync = time.monotonic()
         listed: dict[int, list[str]] = {}  # tick -> its members, for the rows of tick - delay
         first_tick = True
         node.loop_started()
         while not node.stop.is_set():
+            if lockstep.unheard and time.monotonic() - last_resync >= RESYNC_EVERY_S:
+                last_resync = time.monotonic()  # anti-entropy: the whole tables of agents whose rows were missed
+                alive = lockstep.unheard & set(membership.ids("agent"))  # the others: once they are back
+                lockstep.unheard -= set(_adopt(bus, swarm, sorted(alive)))
+                lockstep.unheard &= set(swarm.ids)
             message = lockstep.next_tick(apply)
             if message is None:
                 continue

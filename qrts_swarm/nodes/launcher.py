@@ -57,10 +57,11 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
     commands: dict[str, Callable[[str], list[str]]] = {
         "agent": lambda agent: ["agent", *common, "--id", agent, "--checkpoint-every", str(checkpoint_every)],
         "coordinator": lambda _: ["coordinator", *common, "--checkpoint-every", str(checkpoint_every)],
-        "world": lambda _: ["world", *common]}
+        "world": lambda _: ["world", *common],
+        "router": lambda _: ["router", "--listen", endpoint]}
     start = time.perf_counter()
     try:
-        children.start("router", ["router", "--listen", endpoint])
+        children.start("router", commands["router"]("router"))
         wait_for_port(port, children)
         if cfg.aggregation == "coordinator":
             children.start("coordinator", commands["coordinator"]("coordinator"))

@@ -69,6 +69,7 @@ class Lockstep:
         self.late = self.missed = 0
         self.unheard: set[str] = set()  # senders whose message of some tick was missed
         self.idle = False  # the last next_tick saw no message at all
+        self.restarts = 0  # world restarts seen: tick numbers replay from the world's snapshot after each
         self._world_starts = world_starts
         self._starts_seen = world_starts.count if world_starts is not None else 0
 
@@ -78,6 +79,7 @@ class Lockstep:
         if self._world_starts is not None and self._world_starts.count != self._starts_seen:
             self._starts_seen = self._world_starts.count  # a restarted world counts from its snapshot again
             self.current, self.kept, self.next = -1, {}, None
+            self.restarts += 1
         if self.next is not None:
             message, self.next = self.next, None
         else:
@@ -91,6 +93,8 @@ class Lockstep:
             return None
         if message["tick"] <= self.current:
             return None
+        if self.current >= 0 and message["tick"] > self.current + 1:  # ticks never seen (a partition, a restart):
+            self.unheard |= set(message["agents"]) | {keys.COORDINATOR_ID}  # their messages are re-fetched
         self.current = message["tick"]
         return message
 
@@ -150,7 +154,9 @@ class Lockstep:
                 return self._missing(waiting)
             if item is None or time.monotonic() >= next_check:  # on a timer too: a flood must not hide the deadline
                 next_check = time.monotonic() + POLL_S
-                waiting &= set(self.membership.ids(role))
+                alive = set(self.membership.ids(role))
+                self.unheard |= waiting - alive  # gone: not waited for, but what it sent may be lost
+                waiting &= alive
                 if waiting and until is None and time.monotonic() > deadline:
                     if grace_s is None:
                         log.warning("%s: tick %d: nothing from %s within %.1f s", self.name, tick, sorted(waiting),

@@ -98,6 +98,7 @@ class CoordinatorShare(_Share):
     def _delivered(self, tick: int) -> bool:
         return bool(self.links.delivered(COORDINATOR, self.me, "qsw_rows", tick)[0])
 
+
     def apply(self, message: dict[str, Any], on_time: bool) -> bool:
         if self.links.lossless or self._delivered(message["tick"]):
             self.view[message["states"]] = message["values"]
@@ -133,8 +134,14 @@ class PeerShare(_Share):
         self.members: list[str] = []
         self.at_tick: dict[int, tuple[list[str], np.ndarray | None]] = {}  # tick -> (members, my in_range row)
         self.accepted: dict[tuple[str, int], None] = {}  # (origin, state) applied since the last send (relay)
+        self.world_restarts = 0
 
     def begin(self, message: dict[str, Any], lockstep: Lockstep) -> None:
+        if lockstep.restarts != self.world_restarts:  # ticks replay from the world's snapshot: newer rows may
+            self.world_restarts = lockstep.restarts   # carry smaller ticks, so every held row may be replaced
+            self.ticks.clear()
+            self.at_tick.clear()
+            self.accepted.clear()
         t, self.members = message["tick"], message["agents"]
         row = message["in_range"][self.members.index(self.agent_id)] if "in_range" in message else None
         self.at_tick[t] = (self.members, row)
@@ -222,11 +229,13 @@ class PeerShare(_Share):
 
     def _resync(self, lockstep: Lockstep) -> None:
         """The whole tables of the peers whose rows were missed (the rows that follow keep them current)."""
+        lockstep.unheard &= set(self.swarm.ids) - {self.agent_id}
+        if not lockstep.unheard & set(self.membership.ids("agent")):
+            return  # the peers missed are not back yet: asked once they are
         for _, m in self.bus.get(keys.q_table_all(self.bus.run_id), "table", timeout=0.5):
-            if m["owner"] in lockstep.unheard and m["owner"] != self.agent_id:
+            if m["owner"] in lockstep.unheard:
                 self.swarm.set_table(m["owner"], m["q"])
                 lockstep.unheard.discard(m["owner"])
-        lockstep.unheard &= set(self.membership.ids("agent"))  # a departed peer has nothing more to send
         self.swarm.refresh()
 
 

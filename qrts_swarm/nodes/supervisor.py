@@ -1,6 +1,8 @@
 """The launcher's control server: answers `ctl` directives sent to `ctl/req/launcher` (list, spawn, kill,
 stop, cont; docs/operations.md) on `ctl/reply/<request_id>`, and records every fault directive and
-process signal for summary.json "faults"."""
+process signal for summary.json "faults". It also keeps the router up: a router that dies is started
+again on the same endpoint (every node's session reconnects to it), and `stop` with `for_s` sends
+SIGCONT itself after that long (a stopped router could not carry the `cont`)."""
 
 from __future__ import annotations
 
@@ -41,6 +43,8 @@ class Supervisor:
         self._world_gone_at: float | None = None
         self._host = socket.gethostname()
         self._answered: dict[str, dict[str, Any]] = {}  # request_id -> reply (bounded)
+        self._cont_at: dict[str, float] = {}  # node id -> when to SIGCONT it (`stop` with `for_s`)
+        self.router_restarts = 0
 
     def world_done(self) -> bool:
         """The world ended by itself (exit code 0, or never started), or died and was not spawned again in time."""
@@ -53,7 +57,25 @@ class Supervisor:
         self._world_gone_at = self._world_gone_at or time.monotonic()
         return time.monotonic() - self._world_gone_at > WORLD_GONE_S
 
+    def keep_up(self) -> None:
+        """SIGCONT the nodes whose timed stop is over; start a dead router again."""
+        now = time.monotonic()
+        for node_id in [n for n, at in self._cont_at.items() if at <= now]:
+            del self._cont_at[node_id]
+            try:
+                os.kill(self._pid_of(node_id), signal.SIGCONT)
+            except (ValueError, ProcessLookupError):
+                pass
+        router = self.children.procs.get("router")
+        if router is not None and router.poll() is not None and "router" in self.commands:
+            self.children.start("router", self.commands["router"]("router"))
+            self.router_restarts += 1
+            self.faults.append({"time": round(time.time(), 3), "tick": self.tick, "op": "restart",
+                                "args": {"id": "router", "exit_code": router.returncode},
+                                "request_id": f"router-restart-{self.router_restarts}", "via": "launcher"})
+
     def serve_requests(self) -> None:
+        self.keep_up()
         for _, message in self.metrics.drain():
             self.seen[(message["role"], message["id"])] = message
         for _, message in self.fault_requests.drain():
@@ -96,6 +118,8 @@ class Supervisor:
             node_id = str(args["id"])
             pid = self._pid_of(node_id)
             os.kill(pid, SIGNALS[op])
+            if op == "stop" and args.get("for_s") is not None:
+                self._cont_at[node_id] = time.monotonic() + float(args["for_s"])
             return {"id": node_id, "pid": pid, "signal": SIGNALS[op].name}
         raise ValueError(f"unknown ctl op {op!r}: use one of {', '.join(CTL_OPS)}")
 

@@ -215,9 +215,10 @@ def test_chaos_report_and_the_cli_see_every_node_including_one_started_by_hand(s
         assert all({"id", "role", "pid", "host", "alive", "last_seen_s"} <= set(m) for m in once["members"])
         bad = subprocess.run(cli + ["fault", "--run", str(swarm.out), "partition", "a0,a1"], capture_output=True, timeout=30)
         assert bad.returncode == 2 and bad.stderr.decode().count("\n") == 1
-        report = swarm.ops.chaos(duration_s=8, seed=2, kinds=("drop", "delay", "partition", "stop", "kill"))
+        report = swarm.ops.chaos(duration_s=8, seed=2, kinds=("drop", "delay", "partition", "stop", "kill"),
+                                 roles=("agent",))
         assert report["faults_applied"] >= 2
-        assert report["knowledge_lost_rows"] == 0 and report["published_rows"] > 0
+        assert report["knowledge_lost_rows"] == 0 and report["published_updates"] > 0
         assert report["longest_stall_s"] > 0
         figure("chaos_longest_stall", report["longest_stall_s"])
         if report["recovery_s_median"] is not None:
@@ -232,3 +233,35 @@ def test_chaos_report_and_the_cli_see_every_node_including_one_started_by_hand(s
     recorded = [f["op"] for f in summary["faults"]]
     assert recorded.count("heal") >= report["faults_applied"] - sum(e["kind"] in ("stop", "kill") for e in report["faults"])
     assert recorded[-1] == "kill"
+
+
+@pytest.mark.parametrize("aggregation, roles", [("coordinator", ("agent", "world", "coordinator", "router")),
+                                                ("relay", ("agent", "world", "router"))])
+def test_chaos_on_every_role_loses_no_update(swarm_factory, aggregation, roles):
+    """Kills, stops and partitions of the world, the coordinator and the router as well as the agents; then
+    the set of (agent, state, action, tick) updates that did not reach the swarm table is empty."""
+    swarm = swarm_factory("--agents", "3", "--episodes", "1", "--iterations", "20000", "--seed", "12",
+                          "--aggregation", aggregation)
+    swarm.wait_tick(200)
+    report = swarm.ops.chaos(duration_s=20, seed=3, roles=roles)
+    assert set(report["roles_hit"]) == set(roles)
+    assert report["published_updates"] > 0 and report["knowledge_checked_against"] == (
+        "coordinator" if aggregation == "coordinator" else "views")
+    assert report["knowledge_lost_rows"] == 0, (report["knowledge_lost"], report["faults"])
+    figure(f"chaos_every_role_{aggregation}_longest_stall", report["longest_stall_s"])
+
+
+def test_the_knowledge_check_finds_an_update_the_swarm_table_lacks():
+    from qrts_swarm.ops.live.faults import PublishedRows
+
+    rows = PublishedRows()
+    rows.start_table("a0", 10, np.zeros((162, 3)))
+    rows.take("q/a0", {"agent": "a0", "tick": 12, "states": np.array([5]), "values": np.array([[1.0, 2.0, 3.0]])})
+    table = rows.tables["a0"].copy()
+    assert rows.missing_from_members({"a0": table}, {"a0": table}) == set()
+    stale = table.copy()
+    stale[5, 1] = 0.0
+    assert rows.missing_from_members({"a0": stale}, {"a0": table}) == {("a0", 5, 1, 12)}
+    other = np.zeros((162, 3))
+    assert rows.missing_from_views([np.maximum(table, other)], {"a0": table, "a1": other}) == set()
+    assert rows.missing_from_views([stale], {"a0": table, "a1": other}) == {("a0", 5, 1, 12)}

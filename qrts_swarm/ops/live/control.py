@@ -132,9 +132,11 @@ class Control:
         """SIGKILL (kill -9) one node by id."""
         return request(self.bus, "kill", {"id": node_id}, timeout=self.timeout)
 
-    def stop(self, node_id: str) -> dict[str, Any]:
-        """SIGSTOP one node (it hangs; its token goes after one lease)."""
-        return request(self.bus, "stop", {"id": node_id}, timeout=self.timeout)
+    def stop(self, node_id: str, for_s: float | None = None) -> dict[str, Any]:
+        """SIGSTOP one node (it hangs; its token goes after one lease); `for_s`: the launcher sends SIGCONT
+        itself after that long (the only way to stop the router, which carries the `cont`)."""
+        args = {"id": node_id, **({"for_s": float(for_s)} if for_s is not None else {})}
+        return request(self.bus, "stop", args, timeout=self.timeout)
 
     def cont(self, node_id: str) -> dict[str, Any]:
         """SIGCONT a stopped node."""

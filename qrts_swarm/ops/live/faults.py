@@ -20,21 +20,32 @@ Chaos report (`chaos`), figures defined:
 - longest_stall_s: the largest gap between two consecutive `tick` messages seen during the chaos.
 - recovery_s (per fault): from the fault's end (heal / SIGCONT / respawn) to the first moment the
   world's tick rate over RECOVERY_WINDOW_S is back to half its rate before the chaos.
-- knowledge_lost_rows: after healing and SETTLE_S: rows that some agent published non-zero (every
-  `q/<agent>` message seen) minus the rows filled in Q_sw (coordinator mode: the coordinator's
-  Q_sw; p2p: the emptiest agent's view), counted; 0 = nothing an agent shared was lost.
+- knowledge_lost_rows: after healing and SETTLE_S, with the world stopped for SETTLE_IN_FLIGHT_S (no
+  row in flight): the set of (agent, state, action, tick) updates that did not reach the swarm table.
+  Coordinator mode: entries of the coordinator's copy of an agent's table (`qsw/member/<id>`) equal to
+  neither the agent's newest published row (its table at the chaos start, then every `q/<agent>`
+  message seen) nor its current table (`q/<agent>/table`: a newer row the observer missed). p2p and
+  relay: entries of an agent's view (`q/<agent>/view`) smaller in magnitude than eq. 3 over every
+  agent's current table (the update eq. 3 takes there is the one that did not arrive). Its size;
+  the first 20 in `knowledge_lost`. 0 = nothing lost.
+Roles, hit in turn (a seeded order each round): agents (drop, delay, partition, stop, kill), the world
+and the coordinator (partition alone against every other node, stop, kill then spawn), the router
+(stop, kill: the launcher continues or restarts it itself).
 """
 
 from __future__ import annotations
 
 import json
 import random
+import threading
 import time
 from typing import Any
 
 import numpy as np
 
 from qrts_swarm.bus import Inbox, keys
+from qrts_swarm.core.qrts import swarm_aggregate
+from qrts_swarm.core.state import N_STATES
 from qrts_swarm.ops.live.control import RESEND_EVERY_S, Control, OpsError, new_request_id
 from qrts_swarm.ops.live.monitor import Monitor
 
@@ -42,7 +53,12 @@ REPLY_TIMEOUT_S = 3.0
 SETTLE_S = 3.0
 RECOVERY_WINDOW_S = 0.5
 CHAOS_KINDS = ("drop", "delay", "partition", "stop", "kill")
+CHAOS_ROLES = ("agent", "world", "coordinator", "router")
+ROLE_KINDS = {"agent": CHAOS_KINDS, "world": ("partition", "stop", "kill"), "coordinator": ("partition", "stop", "kill"),
+              "router": ("stop", "kill")}  # the router applies no directives: it is only signalled
 NODE_ROLES = ("world", "agent", "coordinator")  # the roles that apply fault directives
+SETTLE_IN_FLIGHT_S = 1.0  # the world stopped: rows still travelling arrive within this
+RESTART_TIMEOUT_S = 20.0  # a killed router is back (the launcher restarts it) and the world ticks again
 
 
 class Faults(Control):
@@ -123,17 +139,19 @@ class Faults(Control):
         return self.inject("heal", {})
 
     def chaos(self, duration_s: float, seed: int, *, hold_s: tuple[float, float] = (1.0, 3.0),
-              gap_s: tuple[float, float] = (0.5, 1.5), kinds: tuple[str, ...] = CHAOS_KINDS) -> dict[str, Any]:
-        """A random schedule of faults (seeded) for `duration_s`, each held then healed; the report above."""
+              gap_s: tuple[float, float] = (0.5, 1.5), kinds: tuple[str, ...] = CHAOS_KINDS,
+              roles: tuple[str, ...] = CHAOS_ROLES) -> dict[str, Any]:
+        """A random schedule of faults (seeded) on nodes of `roles` for `duration_s`, each held then healed;
+        the report of the module docstring."""
         rng = random.Random(seed)
         ticks = Inbox()
         self.bus.subscribe(keys.tick(self.bus.run_id), "tick", lambda _k, m: ticks(time.monotonic(), m["tick"]))  # (time, tick) pairs
-        published = np.zeros(162, dtype=bool)
-
-        def on_rows(_key: str, message: dict) -> None:
-            published[message["states"][np.any(message["values"] != 0, axis=1)]] = True
-
-        self.bus.subscribe(keys.q_rows_all(self.bus.run_id), "q_rows", on_rows)
+        rows = PublishedRows()
+        self.bus.subscribe(keys.q_rows_all(self.bus.run_id), "q_rows", rows.take)
+        for _, m in self.bus.get(keys.q_table_all(self.bus.run_id), "table", timeout=REPLY_TIMEOUT_S):
+            rows.start_table(m["owner"], m["tick"], m["q"])  # after subscribing: no row falls between the two
+        coordinated = bool(self.membership.ids("coordinator"))
+        launched = {m["role"] for m in self.list() if m.get("started_by") == "launcher"}
         monitor = Monitor(self.ref, bus=self.bus)
         arrivals: list[tuple[float, int]] = []
 
@@ -142,42 +160,27 @@ class Faults(Control):
 
         before_rate = _rate_before(ticks, arrivals)
         events: list[dict[str, Any]] = []
+        turn: list[str] = []
         started = time.monotonic()
         while time.monotonic() - started < duration_s:
-            kind = rng.choice(kinds)
             agents = [m.node_id for m in self.membership.current("agent")]
             if not agents:
                 raise OpsError("chaos: no live agent in the run")
-            victim = rng.choice(agents)
+            present = [r for r in roles if set(ROLE_KINDS[r]) & set(kinds)
+                       and (r == "agent" or (r == "router" and "router" in launched) or self.membership.ids(r))]
+            if not turn:  # every present role in turn (a seeded order per round): each one is hit
+                turn = rng.sample(present, len(present))
+            role = turn.pop()
+            if role not in present:
+                continue
+            kind = rng.choice([k for k in ROLE_KINDS[role] if k in kinds])
+            victim = rng.choice(agents) if role == "agent" else role
             hold = rng.uniform(*hold_s)
-            event: dict[str, Any] = {"kind": kind, "at_s": round(time.monotonic() - started, 3), "hold_s": round(hold, 3)}
-            if kind == "drop":
-                event.update(node=victim, rate=round(rng.uniform(0.2, 0.6), 2))
-                self.node(victim, rate=event["rate"])
-            elif kind == "delay":
-                event.update(node=victim, delay_s=round(rng.uniform(0.01, 0.1), 3))
-                self.node(victim, delay_s=event["delay_s"])
-            elif kind == "partition":
-                shuffled = agents[:]
-                rng.shuffle(shuffled)
-                cut = max(1, len(shuffled) // 2)
-                event["groups"] = [sorted(shuffled[:cut]), sorted(shuffled[cut:])]
-                if event["groups"][1]:
-                    self.partition(event["groups"])
-            elif kind == "stop":
-                event["node"] = victim
-                self.stop(victim)
-            elif kind == "kill":
-                event["node"] = victim
-                self.kill(victim)
+            event: dict[str, Any] = {"kind": kind, "role": role, "node": victim,
+                                     "at_s": round(time.monotonic() - started, 3), "hold_s": round(hold, 3)}
+            self._start_fault(event, rng, agents)
             _wait(hold, take_ticks)
-            if kind == "stop":
-                self.cont(victim)
-            elif kind == "kill":
-                self.membership.wait_gone("agent", victim, timeout=2.0)
-                self.spawn(victim)
-            else:
-                self.heal()
+            self._end_fault(event)
             event["ended_s"] = round(time.monotonic() - started, 3)
             events.append(event)
             _wait(rng.uniform(*gap_s), take_ticks)
@@ -186,20 +189,146 @@ class Faults(Control):
         monitor.poll()
         view = monitor.view()
         take_ticks()
-        base = started  # event times are relative to the chaos start
-        for event in events:
-            event["recovery_s"] = _recovery(arrivals, base + event["ended_s"], before_rate)
+        lost = self._knowledge_lost(rows, coordinated)
+        for event in events:  # event times are relative to the chaos start
+            event["recovery_s"] = _recovery(arrivals, started + event["ended_s"], before_rate)
         gaps = np.diff([t for t, _ in arrivals]) if len(arrivals) > 1 else np.zeros(1)
-        filled = view["swarm"]["qsw_rows_filled"]
         recoveries = [e["recovery_s"] for e in events if e["recovery_s"] is not None]
         return {"run_id": self.ref.run_id, "seed": seed, "duration_s": duration_s, "faults": events,
-                "faults_applied": len(events), "ticks": [arrivals[0][1], arrivals[-1][1]] if arrivals else None,
+                "faults_applied": len(events), "roles_hit": sorted({e["role"] for e in events}),
+                "ticks": [arrivals[0][1], arrivals[-1][1]] if arrivals else None,
                 "tick_rate_before": round(before_rate, 1), "longest_stall_s": round(float(gaps.max()), 3),
                 "recovery_s_median": round(float(np.median(recoveries)), 3) if recoveries else None,
                 "recovery_s_max": round(max(recoveries), 3) if recoveries else None,
-                "published_rows": int(published.sum()), "qsw_rows_filled": filled,
-                "knowledge_lost_rows": None if filled is None else max(0, int(published.sum()) - int(filled)),
+                "published_updates": rows.updates, "knowledge_checked_against": "coordinator" if coordinated else "views",
+                "knowledge_lost_rows": len(lost), "knowledge_lost": sorted(lost)[:20],
                 "agreement": view["swarm"]["agreement"]}
+
+    def _start_fault(self, event: dict[str, Any], rng: random.Random, agents: list[str]) -> None:
+        kind, victim = event["kind"], event["node"]
+        if kind == "drop":
+            event["rate"] = round(rng.uniform(0.2, 0.6), 2)
+            self.node(victim, rate=event["rate"])
+        elif kind == "delay":
+            event["delay_s"] = round(rng.uniform(0.01, 0.1), 3)
+            self.node(victim, delay_s=event["delay_s"])
+        elif kind == "partition":
+            if event["role"] == "agent":
+                shuffled = agents[:]
+                rng.shuffle(shuffled)
+                cut = max(1, len(shuffled) // 2)
+                event["groups"] = [sorted(shuffled[:cut]), sorted(shuffled[cut:])]
+            else:  # the world or the coordinator alone on one side, every other node on the other
+                others = [m.node_id for m in self.membership.current() if m.role in NODE_ROLES and m.node_id != victim]
+                event["groups"] = [[victim], sorted(others)]
+            if event["groups"][1]:
+                self.partition(event["groups"])
+        elif kind == "stop":
+            self.stop(victim, for_s=event["hold_s"] if event["role"] == "router" else None)
+        elif kind == "kill":
+            self.kill(victim)
+
+    def _end_fault(self, event: dict[str, Any]) -> None:
+        kind, role, victim = event["kind"], event["role"], event["node"]
+        if role == "router" and kind in ("stop", "kill"):  # the launcher continues or restarts it by itself
+            _wait_ticking(self, RESTART_TIMEOUT_S)
+        elif kind == "stop":
+            self.cont(victim)
+        elif kind == "kill":
+            self.membership.wait_gone(role, victim, timeout=2.0)
+            if role == "agent":
+                self.spawn(victim)
+            else:
+                self.spawn(role=role)
+        else:
+            self.heal()
+
+    def _knowledge_lost(self, rows: "PublishedRows", coordinated: bool) -> set[tuple[str, int, int, int]]:
+        """The (agent, state, action, tick) updates agents published that did not reach the swarm table (see
+        the module docstring). The world is stopped meanwhile, so no row is in flight."""
+        self.stop("world")
+        try:
+            time.sleep(SETTLE_IN_FLIGHT_S)
+            run = self.bus.run_id
+            current = {m["owner"]: m["q"] for _, m in self.bus.get(keys.q_table_all(run), "table", timeout=REPLY_TIMEOUT_S)}
+            if coordinated:  # one query per agent: the coordinator answers no wildcard on its members
+                held = {m["owner"]: m["q"] for agent in sorted(set(rows.tables) | set(current))
+                        for _, m in self.bus.get(keys.qsw_member(run, agent), "table", timeout=REPLY_TIMEOUT_S)}
+                return rows.missing_from_members(held, current)
+            views = [m["q"] for _, m in self.bus.get(keys.q_view_all(run), "table", timeout=REPLY_TIMEOUT_S)]
+            return rows.missing_from_views(views, current)
+        finally:
+            self.cont("world")
+
+
+class PublishedRows:
+    """Every agent's newest published row per state: its table at the chaos start, then each `q_rows` in
+    arrival order (one publisher's messages arrive in order; ticks replay after a world restart), with
+    the tick it was sent at."""
+
+    def __init__(self):
+        self.tables: dict[str, np.ndarray] = {}
+        self.ticks: dict[str, np.ndarray] = {}
+        self.updates = 0
+        self._lock = threading.Lock()  # rows arrive on Zenoh's thread
+
+    def _of(self, agent: str) -> tuple[np.ndarray, np.ndarray]:
+        if agent not in self.tables:
+            self.tables[agent], self.ticks[agent] = np.zeros((N_STATES, 3)), np.full(N_STATES, -1, dtype=np.int64)
+        return self.tables[agent], self.ticks[agent]
+
+    def start_table(self, agent: str, tick: int, q: np.ndarray) -> None:
+        """The table an agent answered with: the states no row of it was seen for yet (a row seen is as new)."""
+        with self._lock:
+            table, ticks = self._of(agent)
+            unseen = ticks < 0
+            table[unseen], ticks[unseen] = q[unseen], tick
+
+    def take(self, _key: str, message: dict) -> None:
+        with self._lock:
+            table, ticks = self._of(message["agent"])
+            table[message["states"]], ticks[message["states"]] = message["values"], message["tick"]
+            self.updates += int(message["states"].size)
+
+    def missing_from_members(self, held: dict[str, np.ndarray], current: dict[str, np.ndarray]
+                             ) -> set[tuple[str, int, int, int]]:
+        """Entries of the coordinator's copy of an agent's table equal to neither the agent's newest published
+        row nor its current table (a newer update the observer may have missed)."""
+        with self._lock:
+            lost = set()
+            for agent in set(self.tables) | set(current):
+                published, ticks = self._of(agent)
+                now = current.get(agent, published)
+                copy = held.get(agent, np.zeros_like(published))
+                for s, k in zip(*np.nonzero((copy != published) & (copy != now))):
+                    lost.add((agent, int(s), int(k), int(ticks[s])))
+            return lost
+
+    def missing_from_views(self, views: list[np.ndarray], current: dict[str, np.ndarray]
+                           ) -> set[tuple[str, int, int, int]]:
+        """Entries where an agent's view holds less than eq. 3 over every agent's current table: the update
+        eq. 3 takes there (its agent, and the tick it was published at, -1 if unseen) did not reach it."""
+        with self._lock:
+            agents = sorted(current)
+            stacked = np.stack([current[a] for a in agents])
+            expected = swarm_aggregate(stacked)
+            winner = np.argmax(stacked == expected[None], axis=0)  # whose row eq. 3 takes, per entry
+            lost = set()
+            for view in views:
+                view = np.asarray(view)
+                for s, k in zip(*np.nonzero((view != expected) & (np.abs(view) <= np.abs(expected)))):
+                    agent = agents[winner[s, k]]
+                    lost.add((agent, int(s), int(k), int(self._of(agent)[1][s])))
+            return lost
+
+
+def _wait_ticking(faults: "Faults", timeout: float) -> None:
+    """Until the world's ticks reach this session again (after the router came back), or `timeout`."""
+    seen = Inbox()
+    faults.bus.subscribe(keys.tick(faults.bus.run_id), "tick", seen)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and seen.get(0.1) is None:
+        pass
 
 
 def _wait(seconds: float, during) -> None:
