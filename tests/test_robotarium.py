@@ -127,8 +127,12 @@ def _run_both(script, tmp_path, seed=1):
         (theirs, json.loads((tmp_path / "theirs.json").read_text()))
 
 
-def test_an_unmodified_example_reaches_rps_2_1s_end_state_and_report(tmp_path):
-    (ours, mine), (theirs, reference) = _run_both(EXAMPLES / "sensors" / "sensor_readings.py", tmp_path)
+@pytest.mark.parametrize("script", ["sensors/sensor_readings.py",
+                                    # its three per-step figures are drawn headless only at savefig
+                                    "state_estimation/extended_kalman_filter/ekf_experiment.py"])
+def test_an_unmodified_example_reaches_rps_2_1s_end_state_and_report(script, tmp_path):
+    """One robot, so no certificate QP: the same steps as rps 2.1 to the end (docs/robotarium.md's table)."""
+    (ours, mine), (theirs, reference) = _run_both(EXAMPLES / script, tmp_path)
     assert mine["iterations"] == reference["iterations"]  # same drive from the chargers, same waypoints
     assert mine["errors"] == reference["errors"]
     np.testing.assert_allclose(np.array(mine["poses"])[:2], np.array(reference["poses"])[:2], atol=0.05)

@@ -15,8 +15,8 @@ from qrts_swarm.cli.common import fail
 @click.command("rps", context_settings={"ignore_unknown_options": True})
 @click.argument("script", type=click.Path(exists=True, dir_okay=False))
 @click.argument("script_args", nargs=-1, type=click.UNPROCESSED)
-@click.option("--no-figure", is_flag=True, help="Headless: matplotlib Agg; the figure is built (scripts may draw "
-              "on it) but never redrawn or shown.")
+@click.option("--no-figure", is_flag=True, help="Headless: matplotlib Agg; figures are built (scripts may draw "
+              "on them; savefig renders) but never redrawn or shown.")
 @click.option("--fast", is_flag=True, help="No real-time throttle (rps's sim_in_real_time is ignored).")
 @click.option("--seed", type=int, default=None, help="Seed Python's random and numpy's global generator first "
               "(rps draws the chargers' poses, random poses and sensor noise from them).")

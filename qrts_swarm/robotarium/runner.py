@@ -92,13 +92,20 @@ def end_state() -> dict:
             "errors": {k: int(v) for k, v in getattr(r, "_errors", {}).items()}}
 
 
+def _no_idle_redraw(canvas, *args, **kwargs):
+    """Headless: no window shows an idle redraw (scripts' per-step figures cost minutes); savefig still renders."""
+
+
 def run_script(script: Path, args: list[str], seed: int | None, figure: bool, real_time: bool) -> None:
-    """Run script as __main__ with the rps imports redirected; figure False: Agg, built but never redrawn;
+    """Run script as __main__ with the rps imports redirected; figure False: Agg, every figure built but never
+    redrawn (the Robotarium's nor the script's draw_idle; savefig renders);
     real_time False: no throttle; seed: Python's random and numpy's global generator seeded first."""
     if not figure:
         import matplotlib
+        from matplotlib.backend_bases import FigureCanvasBase
 
         matplotlib.use("Agg")
+        FigureCanvasBase.draw_idle = _no_idle_redraw
     from qrts_swarm.robotarium.robotarium import Robotarium
 
     Robotarium.REDRAW, Robotarium.REAL_TIME = figure, real_time

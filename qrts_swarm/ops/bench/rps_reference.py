@@ -4,8 +4,8 @@ in the rps 2.1 environment, where qrts_swarm is not installed.
 
     .venv-rps2/bin/python qrts_swarm/ops/bench/rps_reference.py --seed 1 --record end.json SCRIPT.py
 
-Headless here is what --no-figure does on the drop-in: Agg, the figure built, the per-step redraw
-(ARobotarium._draw_robots) skipped; unthrottled: sim_in_real_time=False.
+Headless here is what --no-figure does on the drop-in: Agg, the figures built, the per-step redraws
+(ARobotarium._draw_robots, every canvas's draw_idle) skipped; unthrottled: sim_in_real_time=False.
 """
 
 import argparse
@@ -18,6 +18,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import numpy as np  # noqa: E402
+from matplotlib.backend_bases import FigureCanvasBase  # noqa: E402
 
 created = []
 
@@ -46,6 +47,7 @@ def main():
 
     rps.robotarium.Robotarium.__init__ = init
     rps.robotarium_abc.ARobotarium._draw_robots = lambda self: None
+    FigureCanvasBase.draw_idle = lambda canvas, *args, **kwargs: None  # as runner.py: no idle redraws headless
     random.seed(options.seed)
     np.random.seed(options.seed)
     sys.argv = [options.script, *options.args]

@@ -85,6 +85,9 @@ def compare_script(script: Path, rps2: Path, seed: int = SEED) -> dict:
                        and retraced["errors"] == theirs["errors"]}
     case = {"script": str(script.relative_to(EXAMPLES)), "seed": seed, "ours_s": ours_t, "rps_s": theirs_t,
             "ratio": theirs_t / ours_t, "ours_run": ours_run, "rps_run": theirs_run,
+            # the scripts loop until done, so the two sides may run other step counts: the time per step too
+            "ratio_per_iteration": theirs_t * ours["iterations"] / (ours_t * theirs["iterations"])
+            if ours["iterations"] and theirs["iterations"] else None,
             "iterations": {"ours": ours["iterations"], "rps": theirs["iterations"]},
             "drive_iterations": {"ours": ours.get("drive_iterations"), "rps": theirs.get("drive_iterations")},
             "errors": {"ours": ours["errors"], "rps": theirs["errors"]},
@@ -115,7 +118,8 @@ def format_case(case: dict) -> str:
     diff, retrace = case["max_position_difference_m"], case.get("retrace_with_rps_certificates")
     drive = case.get("drive_iterations") or {}
     line = (f"  {case['script']:<58} {'ACCEPTED' if case.get('accepted') else 'not accepted'}  ours "
-            f"{case['ours_s']:7.1f} s  rps {case['rps_s']:7.1f} s  ratio {case['ratio']:.1f}x  end "
+            f"{case['ours_s']:7.1f} s  rps {case['rps_s']:7.1f} s  ratio {case['ratio']:.1f}x (per iteration "
+            f"{case.get('ratio_per_iteration') or 0:.1f}x)  end "
             f"{'same' if case['end_state_match'] else 'DIFFERS'} ({'-' if diff is None else f'{diff:.3f} m'})  "
             f"iterations {case['iterations']['ours']}/{case['iterations']['rps']} (drive {drive.get('ours')}/"
             f"{drive.get('rps')})  errors ours {case['errors']['ours'] or 'none'} rps "
