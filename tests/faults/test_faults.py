@@ -155,20 +155,28 @@ def agreement_after(swarm, since: float, tick_after: int, timeout: float) -> flo
     return wait_until(agreed, timeout, "the agents' swarm tables to agree") - since
 
 
-def test_p2p_with_30_percent_of_rows_dropped_completes_and_tables_agree_after_healing(swarm_factory):
+@pytest.mark.parametrize("staleness", ["0", "1"])
+def test_p2p_with_30_percent_of_rows_dropped_completes_and_tables_agree_after_healing(swarm_factory, staleness):
+    """Losses the link model does not know (a real network): exact lockstep waits out the deadline for each,
+    --staleness 1 decides without the missing rows and re-fetches them."""
     swarm = swarm_factory("--agents", "3", "--episodes", "1", "--iterations", "1500", "--aggregation", "p2p",
-                          "--seed", "8", "--deadline", "0.1")
+                          "--seed", "8", "--deadline", "0.1", "--staleness", staleness)
     swarm.wait_tick(200)
     swarm.ops.link(src="*", dst="*", rate=0.3, channel="q")  # every node drops 30 % of the Q-row messages
     tick_faulted, faulted_at = swarm.tick(), time.monotonic()
     tick_later = swarm.wait_tick(tick_faulted + 150, timeout=40)
-    figure("p2p_loss30_ticks_per_s", (tick_later - tick_faulted) / (time.monotonic() - faulted_at), "ticks/s")
+    figure(f"p2p_loss30_staleness{staleness}_ticks_per_s", (tick_later - tick_faulted) / (time.monotonic() - faulted_at),
+           "ticks/s")
     dropped = sum(m.get("dropped_in", 0) for m in swarm.view()["members"] if m["role"] == "agent")
     assert dropped > 0
     healed_at = time.monotonic()
     swarm.ops.heal()
-    converged = agreement_after(swarm, healed_at, swarm.tick(), timeout=30)
-    figure("p2p_loss30_agreement_after_heal", converged)
+    if staleness == "0":  # with staleness an agent's own rows lead its peers' by a tick: views agree only by chance
+        converged = agreement_after(swarm, healed_at, swarm.tick(), timeout=30)
+        figure("p2p_loss30_agreement_after_heal", converged)
+    else:
+        agents = [m for m in swarm.view()["members"] if m["role"] == "agent"]
+        assert all(m.get("resyncs", 0) > 0 for m in agents)  # what stayed missing was fetched again
     summary = swarm.finish()
     assert summary["completed"] and summary["iterations"] == 1500
     assert [f["op"] for f in summary["faults"]] == ["link", "heal"]
