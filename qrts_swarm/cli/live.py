@@ -101,15 +101,20 @@ def ctl_spawn(run, node_id, role, session_options) -> None:
 
 
 def _signal_command(group: click.Group, open_ops, op: str, what: str) -> None:
-    """`<group> kill|stop|cont NODE_ID`: a real signal, sent by the run's launcher."""
+    """`<group> kill|stop|cont NODE_ID`: a real signal, sent by the run's launcher (`stop --for S`: and SIGCONT
+    S seconds later, also by the launcher: the only way to stop the router, which carries the `cont`)."""
     @group.command(op, help=f"{what} one node by id (through the launcher).", short_help=what)
     @click.argument("node_id")
     @_sub_run_option
-    def command(node_id, run, session_options) -> None:
+    def command(node_id, run, session_options, **timed) -> None:
         checked_id(node_id, "node id")
         with open_ops(run, session_options) as ops:
-            result = _ops_call(lambda: getattr(ops, op)(node_id))
+            result = _ops_call(lambda: getattr(ops, op)(node_id, **{k: v for k, v in timed.items() if v is not None}))
         click.echo(f"{result['signal']} sent to {result['id']} (pid {result['pid']})")
+
+    if op == "stop":
+        click.option("--for", "for_s", type=click.FloatRange(0.1, 3600), default=None,
+                     help="Seconds after which the launcher sends SIGCONT itself.")(command)
 
 
 for _op, _what in SIGNALS:
