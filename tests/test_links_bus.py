@@ -54,6 +54,7 @@ SCHEDULES = {
     "relay, 30 % loss, 0.5 m range and a partition": Config(aggregation="relay", links=LinkConfig(
         loss=0.3, comm_range=0.5, partitions=({"from": 50, "until": 200, "groups": [[0], [1, 2]]},))),
     "coordinator, delay 2": Config(aggregation="coordinator", links=LinkConfig(delay=2)),
+    "relay, delay 1, staleness 2, 20 % loss": Config(aggregation="relay", links=LinkConfig(delay=1, staleness=2, loss=0.2)),
 }
 
 

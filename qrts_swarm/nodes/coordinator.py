@@ -26,7 +26,7 @@ from qrts_swarm.engine import rundir
 from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S, Lockstep, WorldStarts
 from qrts_swarm.nodes.run_config import agent_index, from_member, run_q_bound
 from qrts_swarm.nodes.runtime import CHECKPOINT_EVERY, NodeRuntime, table_digest
-from qrts_swarm.nodes.sharing import RESYNC_EVERY_S
+from qrts_swarm.nodes.sharing import RESYNC_EVERY_S, STALE_GRACE_S
 
 log = logging.getLogger("qrts_swarm.nodes.coordinator")
 
@@ -37,7 +37,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
     node = NodeRuntime(bus, out)
     swarm = MemberTables()
     folded = {"tick": 0}  # ticks folded into Q_sw, as `qsw/table` answers
-    ticks = 0
+    ticks = resyncs = 0
     try:
         box = Inbox()
         bus.subscribe(keys.tick(run_id), "tick", box)
@@ -73,6 +73,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
 
         lockstep = Lockstep(box, membership, node.stop, deadline_s, world_starts, name="coordinator", lag=delay)
         last_resync = time.monotonic()
+        grace = STALE_GRACE_S if cfg.links.staleness else None
         listed: dict[int, list[str]] = {}  # tick -> its members, for the rows of tick - delay
         first_tick = True
         node.loop_started()
@@ -80,6 +81,9 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             if lockstep.unheard and time.monotonic() - last_resync >= RESYNC_EVERY_S:
                 last_resync = time.monotonic()  # anti-entropy: the whole tables of agents whose rows were missed
                 alive = lockstep.unheard & set(membership.ids("agent"))  # the others: once they are back
+                if alive:
+                    resyncs += 1  # counted: an adopted table may hold rows the lockstep had not reached
+                    log.info("coordinator: re-fetching the tables of %s (rows missed)", sorted(alive))
                 lockstep.unheard -= set(_adopt(bus, swarm, sorted(alive)))
                 lockstep.unheard &= set(swarm.ids)
             message = lockstep.next_tick(apply)
@@ -92,8 +96,9 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             waiting = {a for a in listed.get(sent, []) if delivered(a, sent)}
             _start_tick(bus, swarm, lockstep, message, apply, sent, waiting, restored if first_tick else None)
             first_tick = False
-            # slack 1: agents that do not decide at t act before our rows, so tick t + 1 may come first
-            lockstep.wait(sent, waiting, "agent", apply, slack=1 + delay)
+            # slack 1 + delay: agents that do not decide at t act before our rows, so tick t + 1 may come first;
+            # with staleness the agents do not wait for these rows, so a lost row is not waited for long either
+            lockstep.wait(sent, waiting, "agent", apply, slack=1 + delay, grace_s=grace)
             with swarm.lock:
                 changed = swarm.refresh()
                 folded["tick"] = t + 1
@@ -107,7 +112,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
                                      rows_filled=int((swarm.view != 0).any(axis=1).sum()))
         save("exit")
     finally:
-        node.finish({"ticks": ticks, "members": list(swarm.ids)})
+        node.finish({"ticks": ticks, "members": list(swarm.ids), "resyncs": resyncs})
     return ticks
 
 

@@ -59,7 +59,8 @@ class _Share:
     def resync_if_due(self, lockstep: Lockstep) -> None:
         now = time.monotonic()
         stale_due = self._skipped_at is not None and lockstep.current - self._skipped_at >= self.staleness
-        if lockstep.unheard and (stale_due or now - self._last_resync >= RESYNC_EVERY_S):
+        if lockstep.unheard and (stale_due or now - self._last_resync >= RESYNC_EVERY_S) \
+                and now - self._last_resync >= STALE_GRACE_S:  # at most one blocking query per grace
             self._last_resync, self._skipped_at = now, None
             self.resyncs += 1
             self._resync(lockstep)
@@ -82,7 +83,7 @@ class _Share:
                                    grace_s=STALE_GRACE_S if self.staleness else None)
         if missing and self.staleness:
             self.skipped += len(missing)
-            self._skipped_at = sent if self._skipped_at is None else self._skipped_at
+            self._skipped_at = tick if self._skipped_at is None else self._skipped_at  # re-fetched K ticks on
 
     def _resync(self, lockstep: Lockstep) -> None:
         pass
@@ -235,6 +236,7 @@ class PeerShare(_Share):
         for _, m in self.bus.get(keys.q_table_all(self.bus.run_id), "table", timeout=0.5):
             if m["owner"] in lockstep.unheard:
                 self.swarm.set_table(m["owner"], m["q"])
+                self._origin_ticks(m["owner"])[:] = m["tick"] - 1  # its rows up to then: older relayed ones lose
                 lockstep.unheard.discard(m["owner"])
         self.swarm.refresh()
 
@@ -245,6 +247,9 @@ class IndependentShare(_Share):
     def __init__(self, cfg: Config, bus: Bus, agent_id: str, q_local: np.ndarray):
         super().__init__(cfg, bus, agent_id, q_local[0])
         self.view = q_local  # (1, S, 3): the learner's own table, live
+
+    def _resync(self, lockstep: Lockstep) -> None:
+        lockstep.unheard.clear()  # nobody's rows are used: nothing to fetch
 
 
 def subscribe_rows(mode: str, bus: Bus, box: Inbox) -> None:

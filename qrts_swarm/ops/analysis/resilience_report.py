@@ -137,7 +137,7 @@ def _srp(c: dict[str, Any]) -> str:
 
 def _verdict(value: float | None, goal: float, higher_is_better: bool) -> str:
     if value is None:
-        return "**not measurable** (a reference never converged)"
+        return "**not met**: a median convergence iteration is missing (that condition never converged)"
     met = value >= goal if higher_is_better else value <= goal
     return "**met**" if met else f"**not met**, by {abs(value - goal):.2f}"
 
@@ -171,16 +171,22 @@ def render(results: dict[str, Any], figures: dict[str, str]) -> str:
         f"| ... and converges within 1.25x of its iterations | {results['loss30']['convergence_ratio']}x | "
         f"{_verdict(results['loss30']['convergence_ratio'], 1.25, False)} |",
         f"| the relay converges at least 1.6x faster than p2p at the shortest range where both converge | "
-        f"{results['relay_speedup']}x at {results['relay_range_m']} m (0 = unlimited) | "
+        + ("neither converges at any range" if results['relay_range_m'] is None else
+           f"{results['relay_speedup']}x at {results['relay_range_m']} m (0 = unlimited)") + " | "
         f"{_verdict(results['relay_speedup'], 1.6, True)} |",
         f"| churn keeps the final greedy SRP within 2 points of the churn-free run (p2p) | "
         f"{results['churn_srp_gap_points']:+.2f} points | {_verdict(results['churn_srp_gap_points'], 2.0, False)} |",
         f"| a bus run at 30 % loss keeps at least 0.8 of the loss-free lockstep ticks/s (p2p) | "
         f"{results['bus_loss30_tick_ratio']} | {_verdict(results['bus_loss30_tick_ratio'], 0.8, True)} |",
         "",
-        "Gaps are the reference minus the condition (positive: the condition is worse); ratios are the condition "
-        "over the reference. Greedy SRP: the share of robot-iterations inside the track in greedy episodes from "
-        "the final tables (eq. 5). Convergence: the first iteration at which the smoothed MCR has made 90 % of its "
+        "Gaps are the reference minus the condition, in SRP points (positive: the condition is worse): the "
+        "loss-free coordinator minus p2p at 30 % loss; p2p without churn minus p2p with it. Ratios: p2p's median "
+        "convergence iteration at 30 % loss over the loss-free coordinator's (above 1: slower); the relay speed-up "
+        "is p2p's median over the relay's (above 1: the relay is faster); the bus ratio is ticks/s at 30 % loss over "
+        "ticks/s without loss, losses the link model knows (for losses it cannot know, see \"The bus under loss\"). "
+        "The 2-point verdicts compare means over seeds; the std over seeds is in the tables. Greedy SRP: the share of robot-iterations inside the track in greedy episodes from "
+        "the final tables (eq. 5); no rows travel while evaluating, so every mode is evaluated on eq. 3 over those "
+        "tables and a condition shows only through what its learners learned. Convergence: the first iteration at which the smoothed MCR has made 90 % of its "
         "rise (`metrics.convergence_iteration`), median over seeds.",
         "",
         "## Loss",
@@ -219,6 +225,10 @@ def render(results: dict[str, Any], figures: dict[str, str]) -> str:
         lines.append(f"| {run['aggregation']} | {run['loss']:.0%} | {run['bus_ticks_per_s']} | "
                      f"{run['inprocess_ticks_per_s']} | {'yes' if run['tables_equal'] else '**no**'} | "
                      f"{run['deadline_misses']}, {run['agents_missed']} |")
+    lines += ["", "These are losses the link model knows, which no node waits for. Losses it cannot know (a real "
+              "network: `qrts-swarm fault drop --rate 0.3 --channel q`) make exact lockstep wait out the barrier "
+              "deadline for each; with `--staleness 1` the agents decide without the missing rows after a 0.1 s grace "
+              "and re-fetch them (docs/operations.md has the measured ticks/s of both).", ""]
     lines += ["", "## What breaks first", ""] + _breaks_first(results) + ["", LINK_MODEL]
     return "\n".join(lines) + "\n"
 

@@ -26,8 +26,9 @@ Chaos report (`chaos`), figures defined:
   neither the agent's newest published row (its table at the chaos start, then every `q/<agent>`
   message seen) nor its current table (`q/<agent>/table`: a newer row the observer missed). p2p and
   relay: entries of an agent's view (`q/<agent>/view`) smaller in magnitude than eq. 3 over every
-  agent's current table (the update eq. 3 takes there is the one that did not arrive). Its size;
-  the first 20 in `knowledge_lost`. 0 = nothing lost.
+  agent's current table (the update eq. 3 takes there is the one that did not arrive; a view holding
+  MORE, e.g. a restarted peer's rows it lost itself, is not counted, so a missed update that only
+  lowered the winning value is not seen either). Its size; the first 20 in `knowledge_lost`.
 Roles, hit in turn (a seeded order each round): agents (drop, delay, partition, stop, kill), the world
 and the coordinator (partition alone against every other node, stop, kill then spawn), the router
 (stop, kill: the launcher continues or restarts it itself).
@@ -143,6 +144,10 @@ class Faults(Control):
               roles: tuple[str, ...] = CHAOS_ROLES) -> dict[str, Any]:
         """A random schedule of faults (seeded) on nodes of `roles` for `duration_s`, each held then healed;
         the report of the module docstring."""
+        usable = [r for r in roles if r in ROLE_KINDS and set(ROLE_KINDS[r]) & set(kinds)]
+        if not usable:
+            raise OpsError(f"chaos: no fault of {', '.join(kinds)} applies to {', '.join(roles)} "
+                           f"(e.g. the router takes only stop and kill)")
         rng = random.Random(seed)
         ticks = Inbox()
         self.bus.subscribe(keys.tick(self.bus.run_id), "tick", lambda _k, m: ticks(time.monotonic(), m["tick"]))  # (time, tick) pairs
@@ -168,6 +173,8 @@ class Faults(Control):
                 raise OpsError("chaos: no live agent in the run")
             present = [r for r in roles if set(ROLE_KINDS[r]) & set(kinds)
                        and (r == "agent" or (r == "router" and "router" in launched) or self.membership.ids(r))]
+            if not present:
+                raise OpsError(f"chaos: no node of {', '.join(usable)} is in the run")
             if not turn:  # every present role in turn (a seeded order per round): each one is hit
                 turn = rng.sample(present, len(present))
             role = turn.pop()
