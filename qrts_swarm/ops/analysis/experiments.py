@@ -254,7 +254,8 @@ def _evaluate(spec: RunSpec, cfg: Config, q_local: np.ndarray, done: int) -> dic
     """Table 2: greedy episodes (epsilon 0) from the trained tables; SRP per episode, mean, std."""
     from qrts_swarm.engine.train import train  # (see execute)
 
-    eval_cfg = cfg.replace(episodes=spec.evaluation_episodes, seed=cfg.seed + EVALUATION_SEED_OFFSET)
+    eval_cfg = cfg.replace(episodes=spec.evaluation_episodes, seed=cfg.seed + EVALUATION_SEED_OFFSET,
+                           links=dataclasses.replace(cfg.links, churn_every=0))  # the trained learners, all of them
     evaluated = train(eval_cfg, training=False, q_init=q_local,
                       on_progress=lambda tick, _: _report(spec.name, done + tick))
     per_episode = srp_per_episode(evaluated.inside, eval_cfg.iterations)
