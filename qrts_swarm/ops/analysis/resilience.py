@@ -41,7 +41,7 @@ from typing import Any
 
 from qrts_swarm.engine import rundir
 from qrts_swarm.ops.analysis.experiments import JOBS, RunSpec, estimate_wall_s, run_resumable
-from qrts_swarm.ops.analysis.study import REPRODUCTION_ARM, arm_file, median_iteration, _spread, _ratio
+from qrts_swarm.ops.analysis.study import REPRODUCTION_ARM, arm_file, log_invocation, median_iteration, _ratio, _spread
 
 RESILIENCE_SCHEMA = "qrts-swarm/resilience/1"
 MODES = ("coordinator", "p2p", "relay")
@@ -67,7 +67,10 @@ class ResilienceProtocol:
 FULL = ResilienceProtocol()
 QUICK = ResilienceProtocol(iterations=1000, episodes=4, seeds=(0, 1), evaluation_episodes=2, agents=(4,),
                            churn_every=2000, churn_episodes=5, bus_agents=3, bus_iterations=300)
-MODE_COST = {"coordinator": 1.0, "p2p": 1.15, "relay": 1.35}  # time per tick over the coordinator's, measured
+# ticks/s of one worker by (aggregation, agents): medians of the full grid's runs (two workers on this 2-core
+# machine, other work beside them; docs/resilience.md), for --dry-run's estimate
+MEASURED_TICKS_PER_S = {("coordinator", 4): 4113, ("coordinator", 8): 2610, ("p2p", 4): 4437, ("p2p", 8): 3301,
+                        ("relay", 4): 3603, ("relay", 8): 2059}
 
 
 @dataclass(frozen=True)
@@ -108,10 +111,11 @@ def conditions(protocol: ResilienceProtocol) -> list[Condition]:
 
 @dataclass(frozen=True)
 class _ModeRun(RunSpec):
-    """A RunSpec whose time estimate knows that p2p and relay ticks cost more than the coordinator's."""
+    """A RunSpec whose time estimate is the grid's measured rate of its aggregation and robot count."""
 
     def estimated_s(self, ticks_per_s: dict[int, float] | None = None) -> float:
-        return super().estimated_s(ticks_per_s) * MODE_COST[self.changes["aggregation"]]
+        rate = MEASURED_TICKS_PER_S.get((self.changes["aggregation"], self.agents))
+        return self.ticks() / rate if rate else super().estimated_s(ticks_per_s)
 
 
 def plan(protocol: ResilienceProtocol) -> list[RunSpec]:
@@ -169,7 +173,7 @@ def run_bus_resumable(protocol: ResilienceProtocol, run_dir: Path, progress: boo
         path = run_dir / f"{spec['name']}.json"
         try:
             saved = json.loads(path.read_text())
-            if saved.get("protocol") == dataclasses.asdict(protocol):
+            if saved.get("protocol") == json.loads(json.dumps(dataclasses.asdict(protocol))):  # tuples saved as lists
                 results[spec["name"]] = saved
                 continue
         except (OSError, ValueError):
@@ -192,9 +196,11 @@ def run_resilience(out: Path, *, quick: bool = False, jobs: int = JOBS, progress
     start = time.perf_counter()
     run_results, reused = run_resumable(plan(protocol), out / "runs", jobs, progress)
     bus = run_bus_resumable(protocol, out / "runs", progress)
-    results = assemble(run_results, bus, protocol, quick=quick, jobs=jobs, wall_s=time.perf_counter() - start,
-                       command=command)
+    wall_s = time.perf_counter() - start
+    results = assemble(run_results, bus, protocol, quick=quick, jobs=jobs, wall_s=wall_s, command=command)
     results["reused_runs"] = reused
+    results["invocations"] = log_invocation(out / "invocations.json", command, wall_s,
+                                            sorted(set(run_results) - set(reused)))
     out.mkdir(parents=True, exist_ok=True)
     rundir.write_json(out / "results.json", results)
     rundir.write_json(out / "resilience.json", contract(results))

@@ -158,7 +158,9 @@ def render(results: dict[str, Any], figures: dict[str, str]) -> str:
         f"({'quick sizes' if results['quick'] else 'the full grid'}: {len(results['runs'])} in-process runs, seeds "
         f"{', '.join(map(str, results['seeds']))}, {p['episodes'] * p['iterations']:,} iterations each "
         f"({p['churn_episodes'] * p['iterations']:,} for churn), {p['evaluation_episodes']} greedy episodes per seed; "
-        f"{results['wall_s'] / 60:.1f} min on {results['jobs']} workers, host {results['host']}). The protocol was declared "
+        f"{sum(i['wall_s'] for i in results.get('invocations', [])) / 60 or results['wall_s'] / 60:.1f} min on "
+        f"{results['jobs']} workers over {len(results.get('invocations', [])) or 1} invocation(s), host {results['host']}: "
+        "`invocations` in the results). The protocol was declared "
         "before the data in `qrts_swarm/ops/analysis/resilience.py`; the link model is described in the section "
         "\"The link model\" below.",
         "",
@@ -229,8 +231,28 @@ def render(results: dict[str, Any], figures: dict[str, str]) -> str:
               "network: `qrts-swarm fault drop --rate 0.3 --channel q`) make exact lockstep wait out the barrier "
               "deadline for each; with `--staleness 1` the agents decide without the missing rows after a 0.1 s grace "
               "and re-fetch them (docs/operations.md has the measured ticks/s of both).", ""]
-    lines += ["", "## What breaks first", ""] + _breaks_first(results) + ["", LINK_MODEL]
+    lines += ["", "## What breaks first", ""] + _breaks_first(results) + ["", "## Reading these numbers", ""]
+    lines += _reading(results) + ["", LINK_MODEL]
     return "\n".join(lines) + "\n"
+
+
+def _reading(results: dict[str, Any]) -> list[str]:
+    """What the tables cannot show by themselves: the seed spread against the goals, and identities by design."""
+    c = results["conditions"]
+    stds = [x["srp_final"]["std"] for x in c.values()]
+    n = max(results["protocol"]["agents"])
+    never = sorted(name for name, x in c.items() if None in x["convergence_iteration"]["by_seed"])
+    return [
+        f"- The std over seeds of the final greedy SRP is {min(stds):.2f} to {max(stds):.2f} points across the "
+        "conditions, against goals of 2 points: a gap smaller than the spread is not a difference these seeds can "
+        "show, in either direction.",
+        "- With a perfect network, coordinator, p2p and relay are the same algorithm bit for bit (tests/test_links.py), "
+        "so the loss 0 cells agree across modes; with churn, too, p2p and the coordinator keep the replaced "
+        f"learner's rows the same way, so their churn rows agree: the {n}-agent churn table measures what is lost with "
+        "a learner's own table (its view of the swarm stays), not the loss of the swarm's knowledge.",
+        f"- Convergence iterations move a lot with the seed (each cell's five values are in the results' `by_seed`); "
+        f"conditions with a seed that never converged: {', '.join(never) if never else 'none'}.",
+    ]
 
 
 def _breaks_first(results: dict[str, Any]) -> list[str]:

@@ -122,7 +122,7 @@ def run_study(out: Path, *, quick: bool = False, jobs: int = JOBS, progress: boo
     wall_s = time.perf_counter() - start
     results = assemble(run_results, protocol, quick=quick, jobs=jobs, wall_s=wall_s, command=command)
     results["reused_runs"] = reused
-    results["invocations"] = _log_invocation(out / "invocations.json", command, wall_s,
+    results["invocations"] = log_invocation(out / "invocations.json", command, wall_s,
                                              sorted(set(run_results) - set(reused)))
     out.mkdir(parents=True, exist_ok=True)
     figures.write_study_figures(results, out)
@@ -130,7 +130,7 @@ def run_study(out: Path, *, quick: bool = False, jobs: int = JOBS, progress: boo
     return results
 
 
-def _log_invocation(path: Path, command: str, wall_s: float, ran: list[str]) -> list[dict[str, Any]]:
+def log_invocation(path: Path, command: str, wall_s: float, ran: list[str]) -> list[dict[str, Any]]:
     """Append this invocation (its command, wall time and the runs it trained) to <out>/invocations.json, so a
     study resumed over several invocations keeps every wall time; returns the whole list."""
     try:
