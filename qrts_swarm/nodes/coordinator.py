@@ -18,10 +18,13 @@ import logging
 import time
 from pathlib import Path
 
+import numpy as np
+
 from qrts_swarm.bus import Bus, Inbox, Membership, SessionOptions, keys
 from qrts_swarm.core.config import Config
 from qrts_swarm.core.links import COORDINATOR, LinkModel
 from qrts_swarm.core.qrts import MemberTables
+from qrts_swarm.core.state import N_STATES
 from qrts_swarm.engine import rundir
 from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S, Lockstep, WorldStarts
 from qrts_swarm.nodes.run_config import agent_index, from_member, run_q_bound
@@ -57,18 +60,24 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
                         "run_id": run_id, "tick": folded["tick"], "members": list(swarm.ids), "source": why},
                         q_local=swarm.members().copy(), keep_previous=True)
 
+        row_ticks: dict[str, np.ndarray] = {}  # agent -> the tick of each row held (-1: a whole table's)
         links = LinkModel(cfg.links, cfg.seed)
         delay = cfg.links.delay
 
         def delivered(agent: str, tick: int) -> bool:
             return links.lossless or bool(links.delivered(agent_index(agent), COORDINATOR, "q_rows", tick)[0])
 
-        def apply(rows: dict, on_time: bool) -> bool:  # a late row still counts
-            if not delivered(rows["agent"], rows["tick"]):
+        def apply(rows: dict, on_time: bool) -> bool:  # a late row still counts, unless a newer one is in
+            agent = rows["agent"]
+            if not delivered(agent, rows["tick"]):
                 return True  # lost on its link: heard, not used
-            if not from_member(bus, membership, rows["agent"], swarm.index):
+            if not from_member(bus, membership, agent, swarm.index):
                 return False
-            swarm.set_rows(rows["agent"], rows["states"], rows["values"])
+            held = row_ticks.setdefault(agent, np.full(N_STATES, -1, dtype=np.int64))
+            newer = rows["tick"] >= held[rows["states"]]  # a delayed old row must not undo a newer one
+            states = rows["states"][newer]
+            held[states] = rows["tick"]
+            swarm.set_rows(agent, states, rows["values"][newer])
             return True
 
         lockstep = Lockstep(box, membership, node.stop, deadline_s, world_starts, name="coordinator", lag=delay)
@@ -77,14 +86,20 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
         listed: dict[int, list[str]] = {}  # tick -> its members, for the rows of tick - delay
         first_tick = True
         node.loop_started()
+        restarts = 0
         while not node.stop.is_set():
+            if lockstep.restarts != restarts:  # a restarted world replays ticks: every held row may be replaced
+                restarts = lockstep.restarts
+                row_ticks.clear()
             if lockstep.unheard and time.monotonic() - last_resync >= RESYNC_EVERY_S:
                 last_resync = time.monotonic()  # anti-entropy: the whole tables of agents whose rows were missed
-                alive = lockstep.unheard & set(membership.ids("agent"))  # the others: once they are back
+                # every live member, not only the silent ones: a fault seldom takes one message alone (a delay
+                # reorders, a stopped router drops queues); the members not alive are asked once they are back
+                alive = (lockstep.unheard | set(swarm.ids)) & set(membership.ids("agent"))
                 if alive:
                     resyncs += 1  # counted: an adopted table may hold rows the lockstep had not reached
                     log.info("coordinator: re-fetching the tables of %s (rows missed)", sorted(alive))
-                lockstep.unheard -= set(_adopt(bus, swarm, sorted(alive)))
+                lockstep.unheard -= set(_adopt(bus, swarm, sorted(alive), row_ticks))
                 lockstep.unheard &= set(swarm.ids)
             message = lockstep.next_tick(apply)
             if message is None:
@@ -94,7 +109,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             listed.pop(t - delay - 1, None)
             sent = t - delay
             waiting = {a for a in listed.get(sent, []) if delivered(a, sent)}
-            _start_tick(bus, swarm, lockstep, message, apply, sent, waiting, restored if first_tick else None)
+            _start_tick(bus, swarm, lockstep, message, apply, sent, waiting, restored if first_tick else None, row_ticks)
             first_tick = False
             # slack 1 + delay: agents that do not decide at t act before our rows, so tick t + 1 may come first;
             # with staleness the agents do not wait for these rows, so a lost row is not waited for long either
@@ -157,7 +172,7 @@ def _from_checkpoint(bus: Bus, swarm: MemberTables, out: Path | None) -> dict[st
 
 
 def _start_tick(bus: Bus, swarm: MemberTables, lockstep: Lockstep, message: dict, apply, sent: int,
-                waiting: set[str], restored: dict[str, list[str]] | None) -> None:
+                waiting: set[str], restored: dict[str, list[str]] | None, row_ticks: dict[str, np.ndarray]) -> None:
     """Tick t begins: every listed agent is a member, the rows kept for tick `sent` (t - delay) are in (ticking
     their senders off `waiting`); a member this process holds no table of (every member, on the first tick:
     `restored` is given then) is adopted whole."""
@@ -167,14 +182,14 @@ def _start_tick(bus: Bus, swarm: MemberTables, lockstep: Lockstep, message: dict
         swarm.add(agent)
     lockstep.apply_kept(sent, apply, waiting)
     if t > 0 and newcomers:  # after the kept rows: a member's own table is newer than any row of it
-        answered = _adopt(bus, swarm, newcomers)  # mid-run: a (re)started coordinator or a late member
+        answered = _adopt(bus, swarm, newcomers, row_ticks)  # mid-run: a (re)started coordinator or a late member
         if restored is not None:
             restored["query"] = answered
     if restored:
         log.info("coordinator: rebuilt Q_sw from %s", restored)
 
 
-def _adopt(bus: Bus, swarm: MemberTables, agents: list[str]) -> list[str]:
+def _adopt(bus: Bus, swarm: MemberTables, agents: list[str], row_ticks: dict[str, np.ndarray]) -> list[str]:
     """Take the whole tables of `agents` (the members a tick lists that this process holds no current table
     of) from their `q_table` queryables; returns who answered. Asked at a tick, not at start-up: the
     tick names the members for certain, where a fresh liveliness view may still be empty."""
@@ -185,5 +200,7 @@ def _adopt(bus: Bus, swarm: MemberTables, agents: list[str]) -> list[str]:
     for _, m in bus.get(keys.q_table_all(bus.run_id), "table", timeout=2.0):
         if m["owner"] in wanted:
             swarm.set_table(m["owner"], m["q"])
+            # rows up to the table's tick are in: older late rows lose
+            row_ticks.setdefault(m["owner"], np.full(N_STATES, -1, dtype=np.int64))[:] = m["tick"] - 1
             answered.append(m["owner"])
     return sorted(answered)
