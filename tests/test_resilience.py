@@ -37,3 +37,11 @@ def test_the_quick_grid_writes_its_results_the_contract_and_the_page(tmp_path):
 def test_the_dry_run_prints_the_grid_and_its_time():
     result = CliRunner().invoke(cli, ["experiment", "resilience", "--dry-run"])
     assert result.exit_code == 0 and "170 runs (5 seeds)" in result.output and "min with 2 worker(s)" in result.output
+
+
+def test_a_truncated_resilience_results_file_is_one_line_and_writes_nothing(tmp_path):
+    results = tmp_path / "results.json"
+    results.write_text(json.dumps({"schema": resilience.RESILIENCE_SCHEMA, "runs": {}}))
+    result = CliRunner().invoke(cli, ["experiment", "report", "--results", str(results), "--out", str(tmp_path / "p.md")])
+    assert result.exit_code == 2 and "without" in result.output and "Traceback" not in result.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results.json"]

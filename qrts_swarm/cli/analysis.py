@@ -156,6 +156,11 @@ def experiment_report(results_file, paper_run_file, out) -> None:
     if isinstance(results, dict) and results.get("schema") == resilience.RESILIENCE_SCHEMA:
         from qrts_swarm.ops.analysis.resilience_report import write_resilience_report
 
+        missing = sorted(set(resilience.RESULTS_FIELDS) - set(results))
+        if missing:
+            fail(f"--results {results_file}: a resilience results.json without {', '.join(missing)}; "
+                 "write it again with `qrts-swarm experiment resilience`")
+
         click.echo(f"wrote {write_resilience_report(results, Path(out))}")
         return
     if isinstance(results, dict) and results.get("schema") == study.STUDY_SCHEMA:

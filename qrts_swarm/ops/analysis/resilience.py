@@ -48,6 +48,7 @@ MODES = ("coordinator", "p2p", "relay")
 LOSSES = (0.0, 0.1, 0.3, 0.5)
 RANGES = (0.3, 0.5, 1.0, 0.0)  # metres; 0 = unlimited
 HEADLINE = ("loss30", "relay_speedup", "relay_range_m", "churn_srp_gap_points", "bus_loss30_tick_ratio")
+RESULTS_FIELDS = ("command", "quick", "protocol", "jobs", "wall_s", "host", "seeds", *HEADLINE, "conditions", "bus", "runs")
 
 
 @dataclass(frozen=True)
