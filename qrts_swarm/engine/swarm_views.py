@@ -66,15 +66,18 @@ class CoordinatorViews:
         folded = NONE
         if due is not None:
             sent, (senders, rows, values) = due
-            keep = self.links.delivered(senders, COORDINATOR, "q_rows", sent)
-            self.heard[senders[keep], rows[keep]] = values[keep]
-            folded = np.unique(rows[keep])
+            if not self.links.lossless:
+                keep = self.links.delivered(senders, COORDINATOR, "q_rows", sent)
+                senders, rows, values = senders[keep], rows[keep], values[keep]
+            self.heard[senders, rows] = values
+            folded = np.unique(rows)
             refresh_swarm_rows(self.q_swarm, self.heard, folded)
         self.to_agents.push(tick, (folded, self.q_swarm[folded]))
         due = self.to_agents.pop(tick)
         if due is not None and due[1][0].size:
             sent, (rows, values) = due
-            receivers = self.agents[self.links.delivered(COORDINATOR, self.agents, "qsw_rows", sent)]
+            receivers = self.agents if self.links.lossless else \
+                self.agents[self.links.delivered(COORDINATOR, self.agents, "qsw_rows", sent)]
             self.view[receivers[:, None], rows] = values
 
 

@@ -97,7 +97,9 @@ def train(
             if track_schedule and tick in track_schedule:
                 world.set_track(track_schedule[tick])
                 obs = world.observe()
-            learners.replace(links.replaced(tick, n_agents))  # churn: new learners, empty tables
+            replaced = links.replaced(tick, n_agents)  # churn: new learners, empty tables
+            if replaced.size:
+                learners.replace(replaced)
             changed = learners.observe(obs.distances, obs.inside, obs.nearby, swarm.view, training)
             swarm.update(tick, changed, obs.poses)
             actions = learners.decide(swarm.view, training)

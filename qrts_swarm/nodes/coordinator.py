@@ -73,7 +73,9 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
                 return True  # lost on its link: heard, not used
             if not from_member(bus, membership, agent, swarm.index):
                 return False
-            held = row_ticks.setdefault(agent, np.full(N_STATES, -1, dtype=np.int64))
+            held = row_ticks.get(agent)
+            if held is None:  # not setdefault: its default would be built for every message
+                held = row_ticks[agent] = np.full(N_STATES, -1, dtype=np.int64)
             newer = rows["tick"] >= held[rows["states"]]  # a delayed old row must not undo a newer one
             states = rows["states"][newer]
             held[states] = rows["tick"]
