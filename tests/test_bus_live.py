@@ -19,7 +19,7 @@ import pytest
 from click.testing import CliRunner
 
 from qrts_swarm.bus import keys
-from qrts_swarm.bus.codec import N_STATES, q_bound
+from qrts_swarm.bus.codec import N_STATES, encode, q_bound
 from qrts_swarm.bus.membership import Membership
 from qrts_swarm.bus.node import Bus
 from qrts_swarm.bus.session import BusError, SessionOptions, free_port, loopback_endpoint, open_session, run_router
@@ -122,6 +122,31 @@ def test_malformed_payloads_are_counted_and_the_subscriber_keeps_going(pair):
     assert wait_until(lambda: sum(world.stats()["rejected"].values()) == 3, 2.0)
     assert world.stats()["rejected"] == {"id_mismatch": 1, "missing_field": 1, "not_msgpack": 1}
     assert world.stats()["in"]["act"]["messages"] == 2
+
+
+def test_a_tick_carries_row_messages_each_checked_and_a_bad_one_left_out(pair):
+    # staleness >= 1: the world forwards the row messages it took, unchanged, inside its next tick
+    world, agent = pair
+    ticks = agent.inbox(keys.tick(RUN), "tick")
+    rows = world.inbox(keys.q_rows_all(RUN), "q_rows")
+    taken = []
+    world.subscribe(keys.q_rows_all(RUN), "q_rows", lambda key, message: taken.append(message), keep_payload=True)
+    wait_matching(agent, keys.q_rows(RUN, "a0"))
+    agent.put(keys.q_rows(RUN, "a0"), "q_rows", tick=3, agent="a0", states=np.array([4]), values=np.ones((1, 3)))
+    assert rows.get(timeout=2.0) is not None and wait_until(lambda: len(taken) == 1, 2.0)
+    hostile = msgpack.packb({"v": 1, "kind": "q_rows", "tick": 3, "agent": "a1", "states": "no"})
+    wrong_kind = encode("act", tick=3, agent="a1", action=0)
+    too_big = encode("qsw_rows", tick=3, states=np.array([0]), values=np.full((1, 3), 2 * BOUND), members=["a0"])
+    _, tick_fields = MESSAGES[0][1:]
+    wait_matching(world, keys.tick(RUN))
+    world.put(keys.tick(RUN), "tick", **{**tick_fields, "tick": 4},
+              carried=[taken[0]["payload"], hostile, wrong_kind, too_big])
+    got = ticks.get(timeout=2.0)
+    assert got is not None
+    carried = got[1]["carried"]
+    assert [(m["kind"], m["agent"], m["tick"]) for m in carried] == [("q_rows", "a0", 3)]
+    np.testing.assert_array_equal(carried[0]["values"], np.ones((1, 3)))
+    assert agent.stats()["rejected"] == {"bad_type": 1, "wrong_kind": 1, "out_of_range": 1}
 
 
 def test_handler_exception_is_counted_not_raised(pair):

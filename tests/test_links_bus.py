@@ -55,6 +55,9 @@ SCHEDULES = {
         loss=0.3, comm_range=0.5, partitions=({"from": 50, "until": 200, "groups": [[0], [1, 2]]},))),
     "coordinator, delay 2": Config(aggregation="coordinator", links=LinkConfig(delay=2)),
     "relay, delay 1, staleness 2, 20 % loss": Config(aggregation="relay", links=LinkConfig(delay=1, staleness=2, loss=0.2)),
+    # staleness 1: the rows ride the world's next tick (nodes/sharing.carries_rows)
+    "coordinator, staleness 1, 30 % loss": Config(aggregation="coordinator", links=LinkConfig(staleness=1, loss=0.3)),
+    "p2p, staleness 1, 0.5 m range": Config(aggregation="p2p", links=LinkConfig(staleness=1, comm_range=0.5)),
 }
 
 

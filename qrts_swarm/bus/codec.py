@@ -107,6 +107,9 @@ SCHEMAS: dict[str, Schema] = {
         "nearby": Spec("array", shape=("N",), dtype="|b1"),
         "poses": Spec("array", shape=(3, "N"), dtype="<f8"),
         "in_range": Spec("array", shape=("N", "N"), dtype="|b1", optional=True),
+        # staleness >= 1: the row messages (`qsw_rows`, or every agent's `q_rows`) of tick - 1 and any late ones,
+        # as their senders published them; a receiver decodes each as if it had come on its own key
+        "carried": Spec("payloads", optional=True),
     }),
     "act": Schema({
         "tick": _TICK,
@@ -239,7 +242,7 @@ def _to_wire(name: str, spec: Spec, value: Any) -> Any:
             raise Rejected("out_of_range", f"{name}: does not fit {spec.dtype}")
         data = np.ascontiguousarray(array, dtype=wanted)
         return {"dtype": spec.dtype, "shape": list(data.shape), "data": data.tobytes()}
-    if spec.type == "ids":
+    if spec.type in ("ids", "payloads"):
         return list(value) if isinstance(value, (list, tuple)) else value
     if isinstance(value, np.generic):  # numpy scalars -> Python scalars msgpack can pack
         return value.item()
@@ -307,6 +310,12 @@ def _check_field(name: str, spec: Spec, value: Any, sizes: dict[str, int], q_lim
         return value
     if kind == "array":
         return _check_array(name, spec, value, sizes, q_limit)
+    if kind == "payloads":
+        if type(value) is not list or not all(type(item) is bytes for item in value):
+            raise Rejected("bad_type", f"{name}: expected a list of msgpack bin")
+        if len(value) > MAX_AGENTS:
+            raise Rejected("out_of_range", f"{name}: {len(value)} payloads > {MAX_AGENTS}")
+        return value
     raise AssertionError(f"schema field {name} has unknown type {kind}")
 
 

@@ -70,6 +70,12 @@ def act_all(run_id: str) -> str:
     return f"{root(run_id)}/act/*"
 
 
+def two_chunks_all(run_id: str) -> str:
+    """Every key of two chunks under the run: `act/<agent>` and `q/<agent>` (and `fault/req`). One
+    subscriber gets an agent's rows and act in the order it sent them (one callback thread)."""
+    return f"{root(run_id)}/*/*"
+
+
 def q_rows(run_id: str, agent: str) -> str:
     return f"{root(run_id)}/q/{check_id(agent, 'agent id')}"
 

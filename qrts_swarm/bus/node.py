@@ -43,6 +43,7 @@ log = logging.getLogger("qrts_swarm.bus")
 LOG_EVERY_S = 5.0
 # Kinds that carry the lockstep barrier must not be dropped by Zenoh under load: block instead.
 _BEST_EFFORT_KINDS = frozenset({"metrics"})
+CARRIED_KINDS = ("q_rows", "qsw_rows")  # what a `tick` may carry (staleness >= 1)
 # The control and observation plane is never faulted, so a directive can always heal what it broke.
 _UNFAULTED_KINDS = frozenset({"metrics", "ctl", "fault", "reply"})
 _UNFAULTED_CHANNELS = frozenset({"metrics", "ctl", "ctl_reply", "fault", "fault_reply", "alive", "config"})
@@ -265,11 +266,12 @@ class Bus:
 
     # -- receiving -----------------------------------------------------------------------------
 
-    def subscribe(self, key_expr: str, kind: str | None, handler: Handler) -> zenoh.Subscriber:
+    def subscribe(self, key_expr: str, kind: str | None, handler: Handler, *, keep_payload: bool = False) -> zenoh.Subscriber:
         """Call `handler(key, message)` (in Zenoh's thread) for every valid `kind` payload on `key_expr`
-        (kind None: any known kind, e.g. a monitor on `keys.everything(run)`)."""
+        (kind None: any known kind, e.g. a monitor on `keys.everything(run)`); `keep_payload`: the message
+        also holds the bytes it came in as, under "payload" (the world carries row messages on, unchanged)."""
         subscriber = self.session.declare_subscriber(
-            key_expr, lambda sample: self._on_sample(kind, handler, sample))
+            key_expr, lambda sample: self._on_sample(kind, handler, sample, keep_payload))
         self._declared.append(subscriber)
         return subscriber
 
@@ -279,7 +281,7 @@ class Bus:
         self.subscribe(key_expr, kind, box)
         return box
 
-    def _on_sample(self, kind: str | None, handler: Handler, sample: zenoh.Sample) -> None:
+    def _on_sample(self, kind: str | None, handler: Handler, sample: zenoh.Sample, keep_payload: bool = False) -> None:
         if self._closed or sample.kind != zenoh.SampleKind.PUT:
             return
         key = str(sample.key_expr)
@@ -289,14 +291,16 @@ class Bus:
             return
         if fault is not None and fault.delay_s > 0:
             self._bump_fault(self._delayed, "in")
-            self._delayer.schedule(fault.delay_s, lambda: self._deliver(kind, handler, key, payload))
+            self._delayer.schedule(fault.delay_s, lambda: self._deliver(kind, handler, key, payload, keep_payload))
         else:
-            self._deliver(kind, handler, key, payload)
+            self._deliver(kind, handler, key, payload, keep_payload)
 
-    def _deliver(self, kind: str | None, handler: Handler, key: str, payload: bytes) -> None:
+    def _deliver(self, kind: str | None, handler: Handler, key: str, payload: bytes, keep_payload: bool = False) -> None:
         message = self._decode(kind, key, payload)
         if message is None:
             return
+        if keep_payload:
+            message["payload"] = payload
         try:
             handler(key, message)
         except Exception:  # never into Zenoh's thread: count, log, keep running
@@ -314,7 +318,26 @@ class Bus:
             self.reject(exc.reason, f"a {kind} payload on {key}: {exc}")
             return None
         self._count("in", message["kind"], len(payload))
+        if "carried" in message:
+            message["carried"] = self._unwrap(message["carried"], key)
         return message
+
+    def _unwrap(self, payloads: list[bytes], key: str) -> list[dict[str, Any]]:
+        """The row messages a `tick` carries, decoded and checked as if each had come on its own key (its id
+        cannot be checked against a key: the world did that when it took it); refused ones are counted, left out."""
+        messages = []
+        for payload in payloads:
+            try:
+                message = decode(None, payload, q_bound=self.q_bound)
+                if message["kind"] not in CARRIED_KINDS:
+                    raise Rejected("wrong_kind", f"a tick carries only {', '.join(CARRIED_KINDS)}, not {message['kind']}")
+                if self.tick_guard is not None:
+                    self.tick_guard.check(message)
+            except Rejected as exc:
+                self.reject(exc.reason, f"a row message carried on {key}: {exc}")
+                continue
+            messages.append(message)
+        return messages
 
     def reject(self, reason: str, detail: str) -> None:
         """Count (and log, rate-limited) a refused message; nodes call it for checks only they can make

@@ -60,7 +60,7 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
         bus.q_bound = run_q_bound(cfg)
         box = Inbox()
         bus.subscribe(keys.tick(run_id), "tick", box)
-        subscribe_rows(cfg.aggregation, bus, box)
+        subscribe_rows(cfg, bus, box)
         if cfg.aggregation == "coordinator":
             membership.wait_for("coordinator", 1, timeout=START_WAIT_S)
         q_init, source, table_tick, q_swarm, peers = _warm_start(bus, cfg, agent_id, out)
@@ -90,6 +90,8 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
         while not node.stop.is_set():
             share.resync_if_due(lockstep)
             message = lockstep.next_tick(share.apply)
+            if message is not None:  # staleness >= 1: the rows of the tick before come inside this one
+                lockstep.hold(message.get("carried", []), share.apply)
             if message is None or agent_id not in message["agents"]:  # no tick yet, or not (yet) in the lockstep
                 if message is None and lockstep.idle:  # no tick for a while (run over, world gone)
                     metrics.idle(position["tick"])

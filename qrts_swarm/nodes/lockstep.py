@@ -98,6 +98,21 @@ class Lockstep:
         self.current = message["tick"]
         return message
 
+    def hold(self, messages: list[Message], apply: Apply) -> None:
+        """Row messages carried inside the tick just handed out (staleness >= 1): each waits for its turn
+        (its tick + lag) like a message that came on its own, or, if that turn has passed, is applied now."""
+        for message in messages:
+            if message["tick"] >= self.current - self.lag:
+                self._keep(message, self.current - self.lag)
+            else:
+                apply(message, False)
+
+    def settle(self, tick: int, waiting: set[str], apply: Apply) -> set[str]:
+        """The barrier of `tick` without a wait (the rows came carried in the tick: there is nothing more to
+        wait for): apply_kept(tick), then the senders still missing, counted as a barrier counts them."""
+        self.apply_kept(tick, apply, waiting)
+        return self._missing(waiting) if waiting else waiting
+
     def _take(self, message: Message, apply: Apply) -> None:
         if message["tick"] > self.current - self.lag:
             self._keep(message, self.current - self.lag)

@@ -1,6 +1,6 @@
 """How an agent process keeps its swarm view Q_sw: one small object per aggregation mode.
 
-    subscribe_rows(cfg.aggregation, bus, box)     # before the warm start: no row published after it is missed
+    subscribe_rows(cfg, bus, box)     # before the warm start: no row published after it is missed
     share = create_share(cfg, bus, membership, agent_id, learners.q_local, q_swarm, peers)
     share.begin(tick_message, lockstep)    # this tick's members; rows of earlier ticks kept aside
     share.send_own(t, states)              # `q_rows` t: the rows eq. 2 changed (always one message)
@@ -14,8 +14,9 @@ also forward rows of other agents' tables, each with its origin and origin tick 
 and state is kept). independent: Q' = Q_i, plain Q-learning, nothing to wait for.
 The link model (core/links.py) is the in-process engine's (engine/swarm_views.py): a row message it
 drops is ignored when it arrives and never waited for, and rows of tick u are used at tick u + lag.
-With links.staleness K > 0 a row still missing STALE_GRACE_S after its turn is decided without,
-applied when it comes, and its sender's table re-fetched K ticks later. Missed row messages are
+With links.staleness K > 0 the rows of tick t come carried inside the world's tick t + 1 (`carries_rows`:
+no delivery per row message and agent); a row the world did not have then is decided without, applied when
+it comes, and its sender's table re-fetched K ticks later. Missed row messages are
 otherwise re-fetched by query at most once per RESYNC_EVERY_S, so a fault-free lockstep run is unchanged.
 """
 
@@ -46,7 +47,7 @@ class _Share:
     def __init__(self, cfg: Config, bus: Bus, agent_id: str, q_own: np.ndarray):
         self.bus, self.agent_id, self.q_own = bus, agent_id, q_own
         self.links, self.me = LinkModel(cfg.links, cfg.seed), agent_index(agent_id)
-        self.lag, self.staleness = self.links.lag, cfg.links.staleness
+        self.lag, self.staleness, self.carried = self.links.lag, cfg.links.staleness, carries_rows(cfg)
         self.rows_key = keys.q_rows(bus.run_id, agent_id)
         bus.publisher(self.rows_key)
         self.resyncs = self.skipped = 0
@@ -79,8 +80,11 @@ class _Share:
         sent = tick - self.lag
         if sent < 0:
             return
-        missing = lockstep.barrier(sent, waiting, role, self.apply, slack=self.lag + int(acted),
-                                   grace_s=STALE_GRACE_S if self.staleness else None)
+        if self.carried:  # what the world's ticks carried is all there is
+            missing = lockstep.settle(sent, waiting, self.apply)
+        else:
+            missing = lockstep.barrier(sent, waiting, role, self.apply, slack=self.lag + int(acted),
+                                       grace_s=STALE_GRACE_S if self.staleness else None)
         if missing and self.staleness:
             self.skipped += len(missing)
             self._skipped_at = tick if self._skipped_at is None else self._skipped_at  # re-fetched K ticks on
@@ -252,8 +256,18 @@ class IndependentShare(_Share):
         lockstep.unheard.clear()  # nobody's rows are used: nothing to fetch
 
 
-def subscribe_rows(mode: str, bus: Bus, box: Inbox) -> None:
-    """The row messages `mode` listens to, into the agent's inbox (independent: none)."""
+def carries_rows(cfg: Config) -> bool:
+    """Whether the world carries the row messages of tick t to the agents inside its tick t + 1: with
+    staleness >= 1 every agent decides at t + 1 on them at the earliest, so nothing is lost by waiting for the
+    world's next tick, and an agent takes one message per tick instead of one per row message."""
+    return cfg.links.staleness >= 1 and cfg.aggregation != "independent"
+
+
+def subscribe_rows(cfg: Config, bus: Bus, box: Inbox) -> None:
+    """The row messages an agent listens to, into its inbox (independent, or carried by the world: none)."""
+    mode = cfg.aggregation
+    if carries_rows(cfg):
+        return
     if mode == "coordinator":
         bus.subscribe(keys.qsw(bus.run_id), "qsw_rows", box)
     elif mode in ("p2p", "relay"):

@@ -39,6 +39,7 @@ from qrts_swarm.engine.run import POSE_EVERY
 from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S, Lockstep
 from qrts_swarm.nodes.run_config import CONFIG_REQUEST, agent_index, config_as_data, run_q_bound
 from qrts_swarm.nodes.runtime import NodeRuntime
+from qrts_swarm.nodes.sharing import STALE_GRACE_S, carries_rows
 
 log = logging.getLogger("qrts_swarm.nodes.world")
 REALTIME_HZ = 30.0
@@ -58,7 +59,11 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
     bus = Bus.open(opts, run_id, "world", keys.WORLD_ID, q_bound=run_q_bound(cfg), token=False)
     node = NodeRuntime(bus, out)
     acts = Inbox()
-    bus.subscribe(keys.act_all(run_id), "act", acts)
+    carrier = _RowCarrier(cfg, bus) if carries_rows(cfg) else None
+    if carrier is not None and not carrier.coordinator:  # rows and acts through one callback, in sent order
+        bus.subscribe(keys.two_chunks_all(run_id), None, carrier.sorter(acts), keep_payload=True)
+    else:
+        bus.subscribe(keys.act_all(run_id), "act", acts)
     bus.serve(keys.config(run_id), "reply", lambda: {"request_id": CONFIG_REQUEST, "ok": True,
                                                      "result": config_as_data(cfg)})
     roster_changed = threading.Event()  # set by Zenoh's thread on any token change: the loop re-reads the roster
@@ -68,6 +73,8 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
     bus.publisher(tick_key)
     record = _Record(cfg.episodes * cfg.iterations)
     acts_barrier = Lockstep(acts, membership, node.stop, deadline_s, name="world", keep_ahead=0)  # no act is early
+    if carrier is not None:
+        carrier.start(membership, node.stop, deadline_s)
     tick = 0
     try:
         snapshot = _load_snapshot(out, run_id, record) if out is not None else None
@@ -96,10 +103,14 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             if (roster_changed.is_set() or swarm.seen_at) and swarm.update(membership, tick, roster_changed):
                 obs = world.observe()  # a robot was added
             fields, idx = swarm.tick_fields(cfg, obs, tick, episode)
+            if carrier is not None:
+                fields["carried"] = carrier.take()
             bus.tick_guard.advance(tick)  # acts outside the window around this tick are refused
             bus.put(tick_key, "tick", **fields)
             until = clock_start + (tick + 1) * period if cfg.clock == "realtime" else None
             _collect_acts(acts_barrier, tick, swarm, record, node, until)
+            if carrier is not None:
+                carrier.collect(tick, until)
             record.observe(tick, idx, obs.inside[idx], obs.nearby[idx], obs.poses)
             obs, tick = world.step(swarm.last_actions), tick + 1
             if node.metrics_due():  # recent_mcr() then averages the rewards since the last metrics
@@ -311,6 +322,49 @@ def _collect_acts(barrier: Lockstep, tick, swarm: _Robots, record, node, until) 
         record.deadline_misses += len(missing) if until is None else 0
     elif until is not None:  # all in early: keep the 30 Hz pace
         node.stop.wait(max(0.0, until - time.monotonic()))
+
+
+class _RowCarrier:
+    """staleness >= 1 (nodes/sharing.carries_rows): the row messages of tick t, as their senders published them,
+    go to the agents inside tick t + 1. p2p: every member's `q_rows`, taken through the acts' subscription,
+    so once an agent's act of tick t is in, its rows of tick t are too (or were lost): no wait. Coordinator:
+    its `qsw_rows`, waited for after the acts at most STALE_GRACE_S. A row not in by then rides a later tick."""
+
+    def __init__(self, cfg: Config, bus: Bus):
+        self.coordinator = cfg.aggregation == "coordinator"
+        self.box = Inbox()
+        if self.coordinator:
+            bus.subscribe(keys.qsw(bus.run_id), "qsw_rows", self.box, keep_payload=True)
+        self.barrier: Lockstep | None = None
+        self.payloads: list[bytes] = []
+
+    def sorter(self, acts: Inbox):
+        """The handler of the p2p world's one subscription: acts to `acts`, rows here, the rest ignored."""
+        def sort(key: str, message: dict) -> None:
+            if message["kind"] == "act":
+                acts(key, message)
+            elif message["kind"] == "q_rows":
+                self.box(key, message)
+        return sort
+
+    def start(self, membership: Membership, stop: threading.Event, deadline_s: float) -> None:
+        self.barrier = Lockstep(self.box, membership, stop, deadline_s, name="world")
+
+    def collect(self, tick: int, until: float | None) -> None:
+        if self.coordinator:
+            self.barrier.barrier(tick, {keys.COORDINATOR_ID}, "coordinator", self._take, until=until,
+                                 grace_s=STALE_GRACE_S)
+        else:
+            self.payloads.extend(message["payload"] for _, message in self.box.drain())
+
+    def _take(self, message: dict, on_time: bool) -> bool:
+        self.payloads.append(message["payload"])
+        return True
+
+    def take(self) -> list[bytes]:
+        """The payloads taken since the last call (the next tick's `carried`)."""
+        payloads, self.payloads = self.payloads, []
+        return payloads
 
 
 class _Record:

@@ -167,7 +167,8 @@ def test_p2p_with_30_percent_of_rows_dropped_completes_and_tables_agree_after_he
     tick_later = swarm.wait_tick(tick_faulted + 150, timeout=40)
     figure(f"p2p_loss30_staleness{staleness}_ticks_per_s", (tick_later - tick_faulted) / (time.monotonic() - faulted_at),
            "ticks/s")
-    dropped = sum(m.get("dropped_in", 0) for m in swarm.view()["members"] if m["role"] == "agent")
+    # the rows' receivers drop them: the agents (staleness 0), or the world that carries them (staleness 1)
+    dropped = sum(m.get("dropped_in", 0) for m in swarm.view()["members"] if m["role"] in ("agent", "world"))
     assert dropped > 0
     healed_at = time.monotonic()
     swarm.ops.heal()

@@ -295,14 +295,16 @@ BUS_AGGREGATIONS = ("coordinator", "p2p")
 MEMORY_POLL_S = 0.2
 
 
-def bus_run(agents: int, aggregation: str, iterations: int, seed: int = 0) -> tuple[dict, dict[str, int]]:
+def bus_run(agents: int, aggregation: str, iterations: int, seed: int = 0,
+            staleness: int = 0) -> tuple[dict, dict[str, int]]:
     """One `qrts-swarm run --engine bus` in a subprocess: (its summary.json, peak VmHWM in kB by node name
     (router, world, coordinator, a0, ...), sampled from /proc while it runs; VmHWM only grows)."""
     with tempfile.TemporaryDirectory(prefix="qrts-bench-") as tmp:
         out = Path(tmp) / "run"
         proc = subprocess.Popen([sys.executable, "-m", "qrts_swarm", "run", "--engine", "bus", "--quiet",
                                  "--agents", str(agents), "--episodes", "1", "--iterations", str(iterations),
-                                 "--aggregation", aggregation, "--seed", str(seed), "--out", str(out)],
+                                 "--aggregation", aggregation, "--seed", str(seed), "--staleness", str(staleness),
+                                 "--out", str(out)],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         peaks: dict[str, int] = {}
         while proc.poll() is None:
@@ -379,6 +381,48 @@ def bench_bus_lockstep(quick: bool) -> dict:
     return {"description": "lockstep ticks/s, `qrts-swarm run --engine bus` (world's clock, from its first tick) "
                            "vs train() in process, same Config; bus_cpu_ms_per_tick: CPU of each role's processes "
                            "(agents summed) per tick, from each node's main-loop start", "cases": cases}
+
+
+# the lockstep orders: exact (rows of tick t decided on at t) and pipelined (`--staleness 1`: at t + 1)
+BUS_ORDERS = {"lockstep": 0, "pipelined": 1}
+
+
+@benchmark("bus_ceiling")
+def bench_bus_ceiling(quick: bool) -> dict:
+    """The bus engine beside a bare replay of its own traffic (bus/ceiling.py: the same processes, keys,
+    session options, payload sizes and waits, no learning, no physics, no codec) on Zenoh, and the same loop
+    over multiprocessing pipes (the local floor), interleaved; ratio = bus median / Zenoh replay median."""
+    from qrts_swarm.bus.ceiling import Plan, replay
+    from qrts_swarm.core.config import LinkConfig
+    from qrts_swarm.nodes.sharing import carries_rows
+
+    iterations, repeats = (300, 1) if quick else (1000, 3)
+    cases = []
+    for order, staleness in BUS_ORDERS.items():
+        for aggregation in BUS_AGGREGATIONS:
+            for agents in BUS_AGENTS:
+                cfg = Config(agents=agents, aggregation=aggregation, links=LinkConfig(staleness=staleness))
+                plan = Plan(aggregation, agents, staleness, carried=carries_rows(cfg))
+                samples: dict[str, list[float]] = {"bus": [], "zenoh": [], "pipes": []}
+                cpu: dict[str, list[dict]] = {"bus": [], "zenoh": [], "pipes": []}
+                for _ in range(repeats):
+                    run = bus_run(agents, aggregation, iterations, staleness=staleness)[0]
+                    samples["bus"].append(run["ticks_per_s"])
+                    cpu["bus"].append(cpu_ms_per_tick(run))
+                    for transport in ("zenoh", "pipes"):
+                        replayed = replay(plan, transport, iterations)
+                        samples[transport].append(replayed["ticks_per_s"])
+                        cpu[transport].append(replayed["cpu_ms_per_tick"])
+                figures = {name: summary(values) for name, values in samples.items()}
+                cases.append({"order": order, "staleness": staleness, "aggregation": aggregation, "agents": agents,
+                              "carried": plan.carried, "iterations": iterations, "unit": "ticks/s",
+                              "payload_bytes": plan.sizes(), **figures,
+                              "cpu_ms_per_tick": {name: {role: round(float(np.median([c[role] for c in runs])), 3)
+                                                         for role in runs[0]} for name, runs in cpu.items()},
+                              "ratio": figures["bus"]["median"] / figures["zenoh"]["median"]})
+    return {"description": "ticks/s: `qrts-swarm run --engine bus` (world's clock) vs a bare replay of its traffic "
+                           "(bus/ceiling.py) on Zenoh and on multiprocessing pipes, same agents and order; "
+                           "ratio = bus / Zenoh replay", "cases": cases}
 
 
 @benchmark("bus_bytes")
@@ -478,6 +522,13 @@ def format_report(report: dict) -> str:
                 lines.append(f"  N={case['robots']:>3}  ours {o['median']:9.1f} [{o['min']:.1f}-{o['max']:.1f}]  "
                              f"rps {t['median']:9.1f} [{t['min']:.1f}-{t['max']:.1f}] {case['unit']}  "
                              f"ratio {case['ratio']:.1f}x  {_outcomes(case)}")
+            elif "zenoh" in case:
+                b, z, p = case["bus"], case["zenoh"], case["pipes"]
+                lines.append(f"  {case['order']:>9} {case['aggregation']:>11} agents={case['agents']}  bus {b['median']:7.0f} "
+                             f"[{b['min']:.0f}-{b['max']:.0f}]  zenoh replay {z['median']:7.0f} [{z['min']:.0f}-{z['max']:.0f}]  "
+                             f"pipes {p['median']:7.0f} ticks/s  bus/zenoh {case['ratio']:.2f}  "
+                             f"CPU ms/tick bus {case['cpu_ms_per_tick']['bus']['total']:.2f} "
+                             f"zenoh {case['cpu_ms_per_tick']['zenoh']['total']:.2f}")
             elif "bus" in case:
                 b, i = case["bus"], case["inprocess"]
                 lines.append(f"  {case['aggregation']:>11} agents={case['agents']}  bus {b['median']:7.0f} "
