@@ -448,9 +448,14 @@ def bench_bus_bytes(quick: bool) -> dict:
                     "by_kind_bytes_per_tick_per_agent": {k: v["bytes"] / per for k, v in sorted(out.items())},
                     "whole_table_bytes": whole}
             case["ratio"] = whole / case["lockstep_bytes_per_tick_per_agent"]
+            # knowledge alone: the row messages, against each agent's whole table (and Q_sw's share of each)
+            case["knowledge_bytes_per_tick_per_agent"] = sum(out.get(k, {"bytes": 0})["bytes"] for k in ("q_rows", "qsw_rows")) / per
+            case["whole_knowledge_bytes_per_agent"] = whole * (1 + 1 / agents if aggregation == "coordinator" else 1)
+            case["knowledge_ratio"] = case["whole_knowledge_bytes_per_agent"] / case["knowledge_bytes_per_tick_per_agent"]
             cases.append(case)
     return {"description": "bytes/messages put on the bus per tick per agent (all kinds; lockstep kinds: tick, "
                            "act, q_rows, qsw_rows) vs one whole 162x3 float64 table per agent per tick, same codec; "
+                           "knowledge: q_rows + qsw_rows vs each agent's whole table (+ Q_sw / N with a coordinator); "
                            "one run each (the traffic is deterministic but for metrics)", "cases": cases}
 
 
@@ -538,7 +543,8 @@ def format_report(report: dict) -> str:
                 lines.append(f"  {case['aggregation']:>11} agents={case['agents']}  "
                              f"{case['bytes_per_tick_per_agent']:7.0f} B and {case['messages_per_tick_per_agent']:.2f} msgs "
                              f"per tick per agent (lockstep {case['lockstep_bytes_per_tick_per_agent']:.0f} B)  "
-                             f"whole table {case['whole_table_bytes']} B  ratio {case['ratio']:.1f}x")
+                             f"whole table {case['whole_table_bytes']} B  ratio {case['ratio']:.1f}x  knowledge "
+                             f"{case['knowledge_bytes_per_tick_per_agent']:.0f} B, ratio {case['knowledge_ratio']:.1f}x")
             elif "world" in case:
                 w, c, a = case["world"], case["coordinator"], case["agent"]
                 lines.append(f"  agents={case['agents']}  world {w['median']:.1f} [{w['min']:.1f}-{w['max']:.1f}]  "
