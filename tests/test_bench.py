@@ -61,11 +61,18 @@ def test_bus_cases_are_formatted():
                   "bus_bytes": {"description": "d", "cases": [
                       {"agents": 8, "aggregation": "p2p", "bytes_per_tick_per_agent": 500.0,
                        "messages_per_tick_per_agent": 4.0, "lockstep_bytes_per_tick_per_agent": 450.0,
-                       "whole_table_bytes": 3979, "ratio": 8.8}]},
+                       "whole_table_bytes": 3979, "ratio": 8.8, "knowledge_bytes_per_tick_per_agent": 114.0,
+                       "knowledge_ratio": 34.9}]},
+                  "bus_ceiling": {"description": "d", "cases": [
+                      {"order": "pipelined", "agents": 8, "aggregation": "p2p", "bus": figure, "zenoh": figure,
+                       "pipes": figure, "ratio": 1.0, "cpu_ms_per_tick": {"bus": {"total": 9.5}, "zenoh": {"total": 1.5},
+                                                                          "pipes": {"total": 0.5}}}]},
                   "bus_memory": {"description": "d", "cases": [
                       {"agents": 8, "world": figure, "coordinator": figure, "agent": figure}]}}}
     text = bench.format_report(report)
-    assert "p2p agents=8  bus       2" in text and "whole table 3979 B  ratio 8.8x" in text
+    assert "p2p agents=8  bus       2" in text and "whole table 3979 B  ratio 8.8x  knowledge 114 B, ratio 34.9x" in text
+    assert "pipelined         p2p agents=8  bus       2 [1-3]  zenoh replay       2" in text
+    assert "CPU ms/tick bus 9.50 zenoh 1.50" in text
     assert "agents=8  world 2.0 [1.0-3.0]" in text
 
 
