@@ -12,7 +12,7 @@ from qrts_swarm.core.config import Config, LearningConfig
 from qrts_swarm.core.learner import Learners
 from qrts_swarm.core.qrts import q_learning_update, qrts_blend, qrts_update, swarm_aggregate
 from qrts_swarm.core.reward import reward
-from qrts_swarm.core.state import N_ACTIONS, N_STATES
+from qrts_swarm.core.state import N_ACTIONS, N_STATES, encode_state, sensor_states
 from qrts_swarm.core.streams import agent_rng
 
 values = st.floats(-50, 50, allow_nan=False, width=64)
@@ -272,3 +272,53 @@ def test_greedy_ties_are_broken_at_random_and_epsilon_follows_training():
     frozen = Learners(_config(step_delay=0), [0], seed=2, q_init=q_init)
     _run(frozen, d, inside, nearby, training=False)
     assert np.array_equal(frozen.q_local[0], q_init)  # evaluation does not update
+
+
+@pytest.mark.parametrize("view", ["shared", "per agent", "independent"])
+def test_the_learners_loop_is_the_specification_bit_for_bit_compiled_or_not(view):
+    # the per-agent loop of core/learner.py, as Python (agent processes) and compiled (in process), against
+    # the vectorised specification: states and rewards of core/state.py and core/reward.py, eq. 2 of
+    # core/qrts.py on the pending transitions, and the epsilon-greedy draw written out
+    cfg, n, ticks = _config(), 6, 600
+    rng = np.random.default_rng(9)
+    d, inside, nearby = _random_observations(rng, ticks, n, p_nearby=0.1)
+    loops = [Learners(cfg, range(n), seed=4, compiled=compiled) for compiled in (False, True)]
+    spec = {"q": np.zeros((n, N_STATES, N_ACTIONS)), "pending": np.full(n, -1), "action": np.zeros(n, np.int64),
+            "hold": np.zeros(n, np.int64), "rewards": np.zeros(n), "actions": np.full(n, 2)}
+    draws = [agent_rng(4, i) for i in range(n)]
+    lr = cfg.learning
+    for t in range(ticks):
+        training = t % 100 < 90
+        swarm = {"shared": swarm_aggregate(spec["q"]), "per agent": rng.normal(size=(n, N_STATES, N_ACTIONS)),
+                 "independent": None}[view]
+        # the specification, vectorised
+        states = encode_state(sensor_states(d[t], cfg.sensors), inside[t])
+        r, _ = reward(d[t], inside[t], cfg.reward, cfg.sensors)
+        hold = np.where(nearby[t], 0, spec["hold"])
+        holding = hold > 0
+        hold -= holding
+        deciding = ~(nearby[t] | holding)
+        learn = deciding & (spec["pending"] >= 0) & training
+        view_now = spec["q"] if view == "independent" else swarm
+        if learn.any():
+            qrts_update(spec["q"], view_now, spec["pending"][learn], spec["action"][learn], r[learn], states[learn],
+                        lr.alpha, lr.gamma, lr.beta, agents=np.flatnonzero(learn))
+        spec["pending"][~holding] = -1
+        spec["rewards"] = np.where(holding, spec["rewards"], r)
+        for k in np.flatnonzero(deciding):
+            u = draws[k].random(2)
+            q = qrts_blend(spec["q"][k, states[k]], view_now[states[k]] if view_now.ndim == 2 else view_now[k, states[k]], lr.beta)
+            best = np.flatnonzero(q == q.max()) if u[0] >= (lr.epsilon if training else lr.eval_epsilon) else np.arange(3)
+            chosen = best[min(int(u[1] * len(best)), len(best) - 1)]
+            if not np.isfinite(d[t, k]).any():
+                chosen = (spec["actions"][k] + 1 + min(int(u[1] * 2), 1)) % 3
+            spec["actions"][k], spec["pending"][k], spec["action"][k], hold[k] = chosen, states[k], chosen, lr.step_delay
+        spec["hold"] = hold
+        for learners in loops:
+            own = learners.q_local if view == "independent" else swarm
+            changed = learners.observe(d[t], inside[t], nearby[t], own, training)
+            assert np.array_equal(changed, np.where(learn, changed, -1)) and np.array_equal(changed >= 0, learn)
+            assert np.array_equal(learners.states, states) and learners.rewards.tobytes() == spec["rewards"].tobytes()
+            assert np.array_equal(learners.decide(own, training), spec["actions"])
+            assert learners.q_local.tobytes() == spec["q"].tobytes(), t
+    assert np.count_nonzero(spec["q"]) > 100

@@ -1,5 +1,5 @@
-"""The learning side of A agents, vectorised over agents: the same code in the in-process engine
-(A = every agent) and in each distributed agent process (A = 1, `indices=[i]`).
+"""The learning side of A agents: the same code in the in-process engine (A = every agent) and in each
+distributed agent process (A = 1, `indices=[i]`).
 
 One tick, two phases; the caller recomputes the swarm table (eq. 3) in between, so every decision
 uses Q_sw after this tick's updates:
@@ -10,23 +10,30 @@ uses Q_sw after this tick's updates:
 
 `swarm_table` is (S, 3) when shared or (A, S, 3) with one view per agent. For
 aggregation == "independent" the caller passes `learners.q_local` itself: then Q' = Q_i exactly
-(qrts_blend returns Q_i where the tables are equal) and eq. 2 is plain Q-learning (eq. 1).
+(the blend returns Q_i where the tables are equal) and eq. 2 is plain Q-learning (eq. 1).
 
 Each agent draws only from its own stream agent_rng(seed, index), exactly two uniforms per
 decision tick whatever the branch, and whether a tick is a decision tick depends only on the
 agent's own observations: an agent process reproduces the engine's agent bit for bit.
+
+The two phases are loops over agents on scalars (`_observe_agents`, `_decide_agents`), read top to
+bottom. An agent process runs them as Python (one agent: ~14 us a tick, a third of the vectorised numpy
+they replace); the in-process engine compiles them with numba (`compiled=True`: 8 agents ~8 us instead
+of ~65), which the world loads anyway. Both give the same bits: IEEE arithmetic in the same order, no
+fused operations; tests/test_qrts.py checks them against eqs. 1-2 as core/qrts.py writes them.
 """
 
 from __future__ import annotations
 
+import functools
+import math
 from typing import Sequence
 
 import numpy as np
 
 from qrts_swarm.core.config import Config
-from qrts_swarm.core.qrts import qrts_blend, qrts_update
-from qrts_swarm.core.reward import reward
-from qrts_swarm.core.state import N_ACTIONS, N_STATES, STRAIGHT, encode_state, sensor_states
+from qrts_swarm.core.reward import case_lookup, case_table
+from qrts_swarm.core.state import N_ACTIONS, N_SENSOR_STATES, N_SENSORS, N_STATES, STRAIGHT
 from qrts_swarm.core.streams import agent_rng
 
 NO_STATE = -1  # no pending transition / no row changed
@@ -35,13 +42,16 @@ NO_STATE = -1  # no pending transition / no row changed
 class Learners:
     """Q tables, pending transitions, holds and random streams of the agents `indices`.
 
-    Per-agent arrays (A,): states (s_t of this tick), rewards (the recorded reward), cases (the
-    pose case of this tick), actions (the current action), learning (a Q-learning step happened
-    this tick). q_local (A, N_STATES, 3) float64 is updated in place (callers may keep a view).
+    Per-agent arrays (A,), updated in place every tick: states (s_t of this tick), rewards (the recorded
+    reward), cases (the pose case of this tick), actions (the current action), learning (a Q-learning step
+    happened this tick). q_local (A, N_STATES, 3) float64 is updated in place (callers may keep a view).
+    compiled: run the two phases compiled (numba; the in-process engine), else as Python.
     """
 
-    def __init__(self, cfg: Config, indices: Sequence[int], seed: int, q_init: np.ndarray | None = None):
+    def __init__(self, cfg: Config, indices: Sequence[int], seed: int, q_init: np.ndarray | None = None,
+                 compiled: bool = False):
         self.cfg = cfg
+        self._observe, self._decide = _compiled_kernels() if compiled else (_observe_agents, _decide_agents)
         self.indices = np.array(list(indices), dtype=np.int64)
         n = len(self.indices)
         self.rngs = [agent_rng(seed, int(i)) for i in self.indices]
@@ -63,7 +73,8 @@ class Learners:
         self.hold = np.zeros(n, dtype=np.int64)  # ticks left holding the action (step delay)
         self.deciding = np.zeros(n, dtype=bool)  # set by observe, consumed by decide
         self.sees_nothing = np.zeros(n, dtype=bool)  # every reading inf: far-away search
-        self._uniforms = np.empty((n, 2))  # decide()'s two draws per agent, filled in place
+        self._changed = np.full(n, NO_STATE, dtype=np.int64)
+        self._uniforms = np.zeros((n, 2))  # decide()'s two draws per agent, filled in place
         self._uniform_rows = list(self._uniforms)  # row views, one per agent (made once, not per tick)
 
     def reset_episode(self) -> None:
@@ -92,31 +103,13 @@ class Learners:
         update, the recorded reward repeats the last decision tick's. training=False: no update.
         Returns the state row each agent updated (A,) int64, -1 where none.
         """
-        distances = np.asarray(distances, dtype=np.float64)
-        nearby = np.asarray(nearby, dtype=bool)
-        lr = self.cfg.learning
-        self.states = encode_state(sensor_states(distances, self.cfg.sensors), inside)
-        r, self.cases = reward(distances, inside, self.cfg.reward, self.cfg.sensors, self.states)
-        self.sees_nothing = ~np.logical_or.reduce(np.isfinite(distances), axis=1)  # ufunc: no .any wrapper
-
-        # nearby: hold reset; holding: count down. ~holding are nearby or deciding agents.
-        self.hold[nearby] = 0
-        holding = self.hold > 0
-        self.hold -= holding
-        self.deciding = ~(nearby | holding)
-        pending = self.pending_state
-        # a deciding agent learns its pending transition (none pending: already NO_STATE)
-        changed = np.where(self.deciding, pending, NO_STATE) if training else np.full_like(pending, NO_STATE)
-        self.learning = changed != NO_STATE
-
-        agents = self.learning.nonzero()[0]
-        if agents.size:
-            qrts_update(self.q_local, q_swarm, changed[agents], self.pending_action[agents], r[agents],
-                        self.states[agents], lr.alpha, lr.gamma, lr.beta, agents=agents)
-        pending[~holding] = NO_STATE  # nearby: dropped; deciding: consumed, decide() sets the next one
-        np.copyto(r, self.rewards, where=holding)  # holding: the recorded reward repeats
-        self.rewards = r
-        return changed
+        lr, sensors = self.cfg.learning, self.cfg.sensors
+        self._observe(np.asarray(distances, dtype=np.float64), np.asarray(inside, dtype=bool),
+                      np.asarray(nearby, dtype=bool), self.q_local, _per_agent(q_swarm), bool(training),
+                      sensors.near, sensors.mid, self.cfg.reward.distance_cap, *case_lookup(), *case_table(self.cfg.reward),
+                      lr.alpha, lr.gamma, lr.beta, self.states, self.rewards, self.cases, self.sees_nothing, self.hold,
+                      self.deciding, self.learning, self.pending_state, self.pending_action, self._changed)
+        return self._changed.copy()
 
     def decide(self, q_swarm: np.ndarray, training: bool) -> np.ndarray:
         """Phase 2: actions (A,) int64 (0 right, 1 left, 2 straight) with the updated swarm table.
@@ -126,39 +119,114 @@ class Learners:
         Then (s_t, a) is pending and the action is held step_delay ticks. Other agents keep
         their action (in avoidance the world overrides it).
         """
-        agents = self.deciding.nonzero()[0]
-        if agents.size == 0:
-            return self.actions.copy()
         lr = self.cfg.learning
-        epsilon = lr.epsilon if training else lr.eval_epsilon
-        # Two uniforms per deciding agent from its own stream: u[:, 0] explore?, u[:, 1] which action.
-        # One call per agent (separate Generators cannot be drawn from in one call), in agent order,
-        # written in place into preallocated rows.
-        for i in agents.tolist():
+        # Two uniforms per deciding agent from its own stream, in agent order (separate Generators cannot be
+        # drawn from in one call), written in place: u[:, 0] explore?, u[:, 1] which action.
+        for i in self.deciding.nonzero()[0].tolist():
             self.rngs[i].random(out=self._uniform_rows[i])
-        u = self._uniforms.take(agents, axis=0)
-        pick = u[:, 1]
-        s = self.states[agents]
-        swarm_rows = q_swarm.take(s, axis=0) if q_swarm.ndim == 2 else q_swarm[agents, s]
-        q_rows = qrts_blend(self.q_local[agents, s], swarm_rows, lr.beta)  # (K, 3) Q'_i(s_t)
-
-        best = q_rows == np.maximum.reduce(q_rows, axis=1, keepdims=True)
-        # exploring: every action counts as best, so the same draw picks one uniformly
-        best |= (u[:, 0] < epsilon)[:, None]
-        # ranks[:, k]: best actions among 0..k, the last column counts them all (cumsum, minus its wrapper)
-        ranks = np.add.accumulate(best, axis=1, dtype=np.int64)
-        n_best = ranks[:, -1]
-        tie_pick = np.minimum((pick * n_best).astype(np.int64), n_best - 1)
-        chosen = (ranks > tie_pick[:, None]).argmax(axis=1)  # the tie_pick-th best action
-        far_away = self.sees_nothing[agents]
-        if lr.far_away_search and np.count_nonzero(far_away):  # count_nonzero: .any() without its wrapper
-            previous = self.actions[agents]
-            other = (previous + 1 + np.minimum((pick * 2).astype(np.int64), 1)) % N_ACTIONS
-            chosen = np.where(far_away, other, chosen)
-
-        self.actions[agents] = chosen
-        self.pending_state[agents] = s
-        self.pending_action[agents] = chosen
-        self.hold[agents] = lr.step_delay
-        self.deciding.fill(False)
+        self._decide(self.q_local, _per_agent(q_swarm), self._uniforms, lr.epsilon if training else lr.eval_epsilon,
+                     lr.beta, lr.far_away_search, lr.step_delay, self.states, self.sees_nothing, self.hold,
+                     self.deciding, self.actions, self.pending_state, self.pending_action)
         return self.actions.copy()
+
+
+def _per_agent(q_swarm: np.ndarray) -> np.ndarray:
+    """(V, S, 3): a shared (S, 3) table as one view for every agent (V = 1), else one view per agent."""
+    return q_swarm[None] if q_swarm.ndim == 2 else q_swarm
+
+
+def _observe_agents(distances, inside, nearby, q_local, q_swarm, training, near, mid, cap, cases_lookup, offsets,
+                    constant, gain, alpha, gamma, beta, states, rewards, cases, sees_nothing, hold, deciding,
+                    learning, pending_state, pending_action, changed):
+    """Learners.observe for every agent k, in place. q_swarm (V, S, 3), V = 1 (shared) or A."""
+    shared = q_swarm.shape[0] == 1
+    for k in range(distances.shape[0]):
+        # Table 1 state and the comparisons the pose rules read (core/reward.py: one lookup)
+        state, code, seen = 0, 0, False
+        for j in range(N_SENSORS):
+            d = distances[k, j]
+            state = state * N_SENSOR_STATES + 2 - int(d <= mid) - int(d <= near)  # digit s_j - 1
+            if math.isfinite(d):
+                code |= 1 << j
+                seen = True
+        d0, d1, d2, d3 = distances[k, 0], distances[k, 1], distances[k, 2], distances[k, 3]
+        code |= int(d0 <= d2) << 4 | int(d1 <= d0) << 5 | int(d1 <= d2) << 6
+        code |= int(d0 < d2) << 7 | int(d3 < d1) << 8 | int(d3 < d0) << 9 | int(d3 < d2) << 10
+        state += int(inside[k]) * N_SENSOR_STATES**N_SENSORS
+        case = cases_lookup[offsets[state] + code]
+        border = cap  # the nearest border, capped
+        for j in range(N_SENSORS):
+            if distances[k, j] < border:
+                border = distances[k, j]
+        r = constant[case] + gain[case] * border
+        states[k], cases[k], sees_nothing[k] = state, case, not seen
+
+        # nearby: hold reset; holding: count down; the others decide, and learn what is pending
+        if nearby[k]:
+            hold[k] = 0
+        holding = hold[k] > 0
+        if holding:
+            hold[k] -= 1
+        deciding[k] = not (nearby[k] or holding)
+        s = pending_state[k] if deciding[k] and training else NO_STATE
+        changed[k], learning[k] = s, s != NO_STATE
+        if s != NO_STATE:  # eq. 2 on (s, a, r, state): Q' = beta Q_i + (1 - beta) Q_sw, exactly Q_i where equal
+            v, a = 0 if shared else k, pending_action[k]
+            mine, swarm = q_local[k, s, a], q_swarm[v, s, a]
+            q_sa = mine if mine == swarm else beta * mine + (1.0 - beta) * swarm
+            best = 0.0
+            for j in range(N_ACTIONS):
+                mine, swarm = q_local[k, state, j], q_swarm[v, state, j]
+                blended = mine if mine == swarm else beta * mine + (1.0 - beta) * swarm
+                if j == 0 or blended > best:
+                    best = blended
+            q_local[k, s, a] = (1.0 - alpha) * q_sa + alpha * (r + gamma * best)
+        if holding:
+            r = rewards[k]  # the recorded reward repeats
+        else:
+            pending_state[k] = NO_STATE  # nearby: dropped; deciding: consumed, decide sets the next one
+        rewards[k] = r
+
+
+def _decide_agents(q_local, q_swarm, uniforms, epsilon, beta, far_away_search, step_delay, states, sees_nothing,
+                   hold, deciding, actions, pending_state, pending_action):
+    """Learners.decide for every deciding agent k, in place (uniforms (A, 2) drawn for them)."""
+    shared = q_swarm.shape[0] == 1
+    for k in range(q_local.shape[0]):
+        if not deciding[k]:
+            continue
+        v, s = 0 if shared else k, states[k]
+        explore, pick = uniforms[k, 0] < epsilon, uniforms[k, 1]
+        blended = np.empty(N_ACTIONS)
+        for j in range(N_ACTIONS):  # Q'_i(s_t), eq. 2's blend
+            mine, swarm = q_local[k, s, j], q_swarm[v, s, j]
+            blended[j] = mine if mine == swarm else beta * mine + (1.0 - beta) * swarm
+        top = blended[0]
+        for j in range(1, N_ACTIONS):
+            if blended[j] > top:
+                top = blended[j]
+        # the best actions (exploring: every action), and the pick-th of them: one draw picks either way
+        n_best = 0
+        for j in range(N_ACTIONS):
+            n_best += int(explore or blended[j] == top)
+        tie = min(int(pick * n_best), n_best - 1)
+        chosen, rank = 0, 0
+        for j in range(N_ACTIONS):
+            if explore or blended[j] == top:
+                if rank == tie:
+                    chosen = j
+                    break
+                rank += 1
+        if far_away_search and sees_nothing[k]:  # a random action other than the previous one
+            chosen = (actions[k] + 1 + min(int(pick * 2), 1)) % N_ACTIONS
+        actions[k], pending_state[k], pending_action[k], hold[k] = chosen, s, chosen, step_delay
+        deciding[k] = False
+
+
+@functools.cache
+def _compiled_kernels():
+    """The two phases compiled (numba, cached on disk): loaded only by a process that asks for them."""
+    import numba
+
+    jit = numba.njit(cache=True, nogil=True)
+    return jit(_observe_agents), jit(_decide_agents)

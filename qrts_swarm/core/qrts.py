@@ -1,4 +1,8 @@
-"""Q-learning (eq. 1) and Q-RTS (eqs. 2-3), vectorised over agents: the one place this math lives.
+"""Q-learning (eq. 1) and Q-RTS (eqs. 2-3), vectorised over agents, as the paper writes them.
+
+Eq. 3 here is what the swarm runs (the coordinator, the views of both engines). Eqs. 1-2 here are the
+specification: the learners run eq. 2 inside their per-agent loop (core/learner.py, compiled in process),
+and tests/test_qrts.py checks that loop against `qrts_update` bit for bit.
 
 Shapes: S states, 3 actions, A agents. q_local (A, S, 3) holds every agent's table Q_i; a swarm
 table Q_sw is (S, 3) when all agents share it, or (A, S, 3) when each agent keeps its own view

@@ -78,7 +78,7 @@ def classify_pose(distances: np.ndarray, inside: np.ndarray, sensors_cfg: Sensor
     # The rules read only the state and these comparisons: one lookup, not a dozen masked writes per tick.
     bits = np.concatenate((np.isfinite(d), d.take(_AT_MOST[0], axis=1) <= d.take(_AT_MOST[1], axis=1),
                            d.take(_BELOW[0], axis=1) < d.take(_BELOW[1], axis=1)), axis=1)
-    cases, offsets = _case_lookup()
+    cases, offsets = case_lookup()
     return cases.take(offsets.take(states) + bits @ _BIT_WEIGHTS)
 
 
@@ -113,7 +113,7 @@ def _rules(s: np.ndarray, inside: np.ndarray, seen: np.ndarray, at_most: np.ndar
 
 
 @functools.cache
-def _case_lookup() -> tuple[np.ndarray, np.ndarray]:
+def case_lookup() -> tuple[np.ndarray, np.ndarray]:
     """The rules run once on every state and comparison code: cases (R * _N_CODES,) int8, R distinct rows
     (the rules read only part of the state: kept small for the agent processes), and each state's row
     offset (N_STATES,) int64; the case of (state, code) is cases[offsets[state] + code]."""
@@ -138,7 +138,7 @@ def _first_match(rules: list[tuple[np.ndarray, int]], default: int) -> np.ndarra
 
 
 @functools.lru_cache(maxsize=32)
-def _case_table(cfg: RewardConfig) -> tuple[np.ndarray, np.ndarray]:
+def case_table(cfg: RewardConfig) -> tuple[np.ndarray, np.ndarray]:
     """(14,) each, by case: the constant part (general + case value) and the border-distance gain."""
     constant, gain = np.zeros(N_CASES + 1), np.zeros(N_CASES + 1)
     for case, (is_inside, field, sign) in CASES.items():
@@ -159,12 +159,12 @@ def reward(distances: np.ndarray, inside: np.ndarray, cfg: RewardConfig, sensors
     """
     distances = np.asarray(distances, dtype=np.float64)
     cases = classify_pose(distances, inside, sensors_cfg, states)
-    constant, gain = _case_table(cfg)
+    constant, gain = case_table(cfg)
     border_distance = np.minimum.reduce(distances, axis=1, initial=cfg.distance_cap)  # the cap joins the min
     return constant.take(cases) + gain.take(cases) * border_distance, cases
 
 
 def reward_bound(cfg: RewardConfig) -> float:
     """max |r| over every case and border distance: the reward is linear in d in [0, distance_cap]."""
-    constant, gain = _case_table(cfg)
+    constant, gain = case_table(cfg)
     return float(max(np.abs(constant[1:]).max(), np.abs(constant[1:] + gain[1:] * cfg.distance_cap).max()))

@@ -80,7 +80,7 @@ def train(
     cfg.validate()
     n_agents, n_ticks = cfg.agents, cfg.episodes * cfg.iterations
     world = World(cfg, n_agents, world_rng(cfg.seed))
-    learners = Learners(cfg, range(n_agents), cfg.seed, q_init=_broadcast(q_init, n_agents))
+    learners = Learners(cfg, range(n_agents), cfg.seed, q_init=_broadcast(q_init, n_agents), compiled=True)
     swarm = create_views(cfg, learners.q_local)
     links = LinkModel(cfg.links, cfg.seed)
 
