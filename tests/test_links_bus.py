@@ -142,3 +142,24 @@ def test_forged_relayed_rows_are_counted_and_cannot_outlive_the_origins_next_row
     share.apply(_rows(bound, **_relay(["a2"], [4], [[-bound, 0, 0]], [8])), True)  # the forgery again: older now
     share.swarm.refresh()
     assert share.view[4, 0] == 0.5
+
+
+def test_the_world_carries_at_most_its_budget_a_tick_and_the_rest_on_the_next():
+    from qrts_swarm.nodes import world
+
+    cfg = Config(agents=3, aggregation="p2p", links=LinkConfig(staleness=1))
+    bus = Bus.open(SessionOptions(mode="peer"), "rcarry", "world", "world", q_bound=run_q_bound(cfg), token=False)
+    try:
+        carrier = world._RowCarrier(cfg, bus)
+        big = world.CARRY_BUDGET // 3 + 1  # three of them do not fit in one tick
+        carrier.payloads = [bytes([k]) * big for k in range(5)]
+        first = carrier.take()
+        assert [p[0] for p in first] == [0, 1] and [p[0] for p in carrier.take()] == [2, 3]
+        assert [p[0] for p in carrier.take()] == [4] and carrier.take() == [] and carrier.dropped == 0
+        carrier.payloads = [bytes([k]) * big for k in range(12)]  # a backlog beyond two budgets: the oldest go
+        assert len(carrier.take()) == 2 and carrier.dropped > 0
+        assert sum(map(len, carrier.payloads)) <= 2 * world.CARRY_BUDGET and carrier.payloads[-1][0] == 11
+        carrier.payloads, dropped = [b"x" * (world.CARRY_BUDGET + 1), b"y"], carrier.dropped  # no row message is that big
+        assert carrier.take() == [b"y"] and carrier.dropped == dropped + 1
+    finally:
+        bus.close()

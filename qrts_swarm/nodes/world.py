@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from qrts_swarm.bus import Bus, Inbox, Membership, SessionOptions, keys
+from qrts_swarm.bus.codec import MAX_PAYLOAD_BYTES
 from qrts_swarm.core.config import Config
 from qrts_swarm.core.dynamics import Violations
 from qrts_swarm.core.links import in_range
@@ -49,6 +50,7 @@ SNAPSHOT_EVERY = 500
 SNAPSHOT_SCHEMA = "qrts-swarm/world-snapshot/2"
 SNAPSHOT_FILE = "snapshot.json"
 TICK_ARRAYS = ("rewards", "inside", "avoiding", "present")  # the record's per-tick, per-robot arrays
+CARRY_BUDGET = MAX_PAYLOAD_BYTES // 2  # bytes of row messages one tick carries at most (the rest: the next)
 MAX_CHUNK_TICKS = 65_536  # no merge beyond: a merge is a pause of the loop, so it stays a few MB
 
 
@@ -123,7 +125,8 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
         node.publish_metrics(tick, done=1, mcr=record.recent_mcr())
         log.info("world: %d ticks, %d late, %d deadline misses", tick, record.late_ticks, record.deadline_misses)
     finally:
-        node.finish({"ticks": tick, "late_ticks": record.late_ticks, "deadline_misses": record.deadline_misses})
+        node.finish({"ticks": tick, "late_ticks": record.late_ticks, "deadline_misses": record.deadline_misses,
+                     **({"carried_dropped": carrier.dropped} if carrier is not None else {})})
     return tick
 
 
@@ -337,6 +340,7 @@ class _RowCarrier:
             bus.subscribe(keys.qsw(bus.run_id), "qsw_rows", self.box, keep_payload=True)
         self.barrier: Lockstep | None = None
         self.payloads: list[bytes] = []
+        self.dropped = 0  # payloads left out for want of room (never, below ~500 KB of rows a tick)
 
     def sorter(self, acts: Inbox):
         """The handler of the p2p world's one subscription: acts to `acts`, rows here, the rest ignored."""
@@ -362,9 +366,20 @@ class _RowCarrier:
         return True
 
     def take(self) -> list[bytes]:
-        """The payloads taken since the last call (the next tick's `carried`)."""
-        payloads, self.payloads = self.payloads, []
-        return payloads
+        """The payloads taken since the last call (the next tick's `carried`), at most CARRY_BUDGET bytes of
+        them: the rest ride the tick after (a tick must stay under the codec's MAX_PAYLOAD_BYTES)."""
+        fitting = [payload for payload in self.payloads if len(payload) <= CARRY_BUDGET]  # a row message that big
+        self.dropped += len(self.payloads) - len(fitting)                               # is no sender of ours
+        self.payloads, size, count = fitting, 0, 0
+        for payload in self.payloads:
+            if size + len(payload) > CARRY_BUDGET:
+                break
+            size, count = size + len(payload), count + 1
+        taken, self.payloads = self.payloads[:count], self.payloads[count:]
+        while sum(map(len, self.payloads)) > 2 * CARRY_BUDGET:  # a backlog that never drains: the oldest go
+            self.payloads.pop(0)                                 # (their senders' tables are re-fetched)
+            self.dropped += 1
+        return taken
 
 
 class _Record:
