@@ -149,6 +149,26 @@ def test_a_tick_carries_row_messages_each_checked_and_a_bad_one_left_out(pair):
     assert agent.stats()["rejected"] == {"bad_type": 1, "wrong_kind": 1, "out_of_range": 1}
 
 
+def test_a_world_reads_only_acts_and_rows_on_its_two_chunk_subscription_and_no_tick_moves_its_window(pair):
+    # the p2p world with --staleness >= 1 takes acts and rows through one subscription on qrts/<run>/*/*
+    world, agent = pair
+    got = []
+    world.subscribe(keys.two_chunks_all(RUN), {"act": "act", "q": "q_rows"}, lambda key, m: got.append(m["kind"]))
+    world.tick_guard.advance(10)
+    forged = encode("tick", **{**MESSAGES[0][2], "tick": 14})
+    wait_matching(agent, keys.act(RUN, "a0"))
+    for key in (keys.fault(RUN), keys.q_rows(RUN, "a0"), keys.act(RUN, "a0")):
+        for _ in range(30):  # each would move a following window by up to 4 ticks
+            agent.session.put(key, forged)
+    agent.put(keys.act(RUN, "a0"), "act", tick=11, agent="a0", action=1)
+    agent.put(keys.q_rows(RUN, "a0"), "q_rows", tick=11, agent="a0", states=np.array([3]), values=np.ones((1, 3)))
+    assert wait_until(lambda: len(got) == 2, 2.0)
+    assert got == ["act", "q_rows"] and world.tick_guard.current == 10
+    world.tick_guard.check({"kind": "tick", "tick": 13})  # in the window, yet the sender of ticks does not follow it
+    assert world.tick_guard.current == 10
+    assert world.stats()["rejected"] == {"wrong_kind": 60}  # on q/ and act/: refused; on fault/req: not read
+
+
 def test_handler_exception_is_counted_not_raised(pair):
     world, agent = pair
     calls = []

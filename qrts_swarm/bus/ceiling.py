@@ -250,29 +250,31 @@ def replay(plan: Plan, transport: str, ticks: int, timeout_s: float = 120.0) -> 
     context = mp.get_context("spawn")  # fresh interpreters, as the nodes are
     ready, results, go = context.Queue(), context.Queue(), context.Event()
     processes, router_stop = [], context.Event()
-    if transport == "zenoh":
-        endpoint = loopback_endpoint(free_port())
-        processes.append(context.Process(target=run_router, args=(SessionOptions(listen=[endpoint]), router_stop)))
-        processes[0].start()
-        _wait_for_router(endpoint)
-        for role, slot in _roles(plan):
-            processes.append(context.Process(target=_zenoh_process,
-                                             args=(plan, role, slot, ticks, endpoint, ready, go, results)))
-    else:
-        for (role, slot), (outgoing, incoming) in _pipes(plan, context).items():
-            processes.append(context.Process(target=_pipe_process,
-                                             args=(plan, role, slot, ticks, outgoing, incoming, ready, go, results)))
     try:
-        for process in processes[1 if transport == "zenoh" else 0:]:
-            process.start()
+        if transport == "zenoh":
+            endpoint = loopback_endpoint(free_port())
+            router = context.Process(target=run_router, args=(SessionOptions(listen=[endpoint]), router_stop))
+            processes.append(router)
+            router.start()
+            _wait_for_router(endpoint)
+            for role, slot in _roles(plan):
+                processes.append(context.Process(target=_zenoh_process,
+                                                 args=(plan, role, slot, ticks, endpoint, ready, go, results)))
+        else:
+            for (role, slot), (outgoing, incoming) in _pipes(plan, context).items():
+                processes.append(context.Process(target=_pipe_process,
+                                                 args=(plan, role, slot, ticks, outgoing, incoming, ready, go, results)))
+        for process in processes:
+            if process.pid is None:
+                process.start()
         for _ in _roles(plan):
-            ready.get(timeout=timeout_s)
+            _get(ready, processes, timeout_s)
         time.sleep(SETTLE_S)
         go.set()
         cpu: dict[str, float] = {}
         ticks_per_s = 0.0
         for _ in _roles(plan):
-            role, cpu_s, rate = results.get(timeout=timeout_s)
+            role, cpu_s, rate = _get(results, processes, timeout_s)
             cpu[role] = cpu.get(role, 0.0) + 1000 * cpu_s / ticks
             ticks_per_s = rate if rate is not None else ticks_per_s
         cpu["total"] = sum(cpu.values())
@@ -280,10 +282,26 @@ def replay(plan: Plan, transport: str, ticks: int, timeout_s: float = 120.0) -> 
     finally:
         router_stop.set()
         for process in processes:
+            if process.pid is None:  # never started
+                continue
             process.join(timeout=5.0)
             if process.is_alive():
                 process.kill()
                 process.join()
+
+
+def _get(box, processes: list, timeout_s: float):
+    """The next item of a multiprocessing queue; RuntimeError at once if a process of the replay died."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return box.get(timeout=0.5)
+        except queue.Empty:
+            dead = [p.name for p in processes if p.exitcode not in (None, 0)]
+            if dead:
+                raise RuntimeError(f"the ceiling's replay lost {', '.join(dead)}") from None
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the ceiling's replay did not answer within {timeout_s:.0f} s") from None
 
 
 def _wait_for_router(endpoint: str, timeout_s: float = 10.0) -> None:

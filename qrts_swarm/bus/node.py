@@ -49,6 +49,7 @@ _UNFAULTED_KINDS = frozenset({"metrics", "ctl", "fault", "reply"})
 _UNFAULTED_CHANNELS = frozenset({"metrics", "ctl", "ctl_reply", "fault", "fault_reply", "alive", "config"})
 
 Handler = Callable[[str, dict[str, Any]], None]
+Kind = str | dict[str, str] | None  # what a subscription decodes: one kind, a kind per key channel, or any
 
 
 @dataclass
@@ -72,14 +73,15 @@ class TickGuard:
     """The receiver's current tick and the window a tick-stamped message must fall in.
 
     `current` is None until known (a late joiner accepts its first tick from anywhere); an accepted
-    `tick` message moves it forward, and a node that sends ticks (the world) sets it itself. After
+    `tick` message moves it forward, except at a node that sends ticks (the world, `follows=False`),
+    which sets it itself: a tick someone else sends must not move the world's window. After
     RESYNC_S without an accepted tick (a partition, a restarted world) the next tick is taken whatever
     its number, so a node cut off for longer than the window can rejoin."""
 
     RESYNC_S = 3.0
 
-    def __init__(self, behind: int = TICK_BEHIND, ahead: int = TICK_AHEAD):
-        self.behind, self.ahead = behind, ahead
+    def __init__(self, behind: int = TICK_BEHIND, ahead: int = TICK_AHEAD, follows: bool = True):
+        self.behind, self.ahead, self.follows = behind, ahead, follows
         self.current: int | None = None
         self._last_tick_at = 0.0
         self._lock = threading.Lock()
@@ -95,7 +97,7 @@ class TickGuard:
                     raise Rejected("stale_tick", f"{message['kind']} tick {tick} < current {current} - {self.behind}")
                 if tick > current + self.ahead:
                     raise Rejected("future_tick", f"{message['kind']} tick {tick} > current {current} + {self.ahead}")
-            if is_tick:
+            if is_tick and self.follows:
                 if current is None or tick > current or time.monotonic() - self._last_tick_at > self.RESYNC_S:
                     self.current = tick
                 self._last_tick_at = time.monotonic()
@@ -196,7 +198,7 @@ class Bus:
         self.q_bound = q_bound
         # tick/act/q_rows/qsw_rows outside its window are rejected by the lockstep's nodes; an observer (monitor,
         # launcher) is not in the lockstep, so a burst after a partition must not hide rows from it
-        self.tick_guard = TickGuard() if role in LOCKSTEP_ROLES else None
+        self.tick_guard = TickGuard(follows=role != "world") if role in LOCKSTEP_ROLES else None
         self._lock = threading.Lock()
         self._counts: dict[str, dict[str, list[int]]] = {"in": defaultdict(lambda: [0, 0]),
                                                           "out": defaultdict(lambda: [0, 0])}
@@ -266,10 +268,13 @@ class Bus:
 
     # -- receiving -----------------------------------------------------------------------------
 
-    def subscribe(self, key_expr: str, kind: str | None, handler: Handler, *, keep_payload: bool = False) -> zenoh.Subscriber:
+    def subscribe(self, key_expr: str, kind: Kind, handler: Handler, *,
+                  keep_payload: bool = False) -> zenoh.Subscriber:
         """Call `handler(key, message)` (in Zenoh's thread) for every valid `kind` payload on `key_expr`
-        (kind None: any known kind, e.g. a monitor on `keys.everything(run)`); `keep_payload`: the message
-        also holds the bytes it came in as, under "payload" (the world carries row messages on, unchanged)."""
+        (kind None: any known kind, e.g. a monitor on `keys.everything(run)`; a dict: the kind each key
+        channel must carry, e.g. {"act": "act", "q": "q_rows"}, other channels ignored unread);
+        `keep_payload`: the message also holds the bytes it came in as, under "payload" (the world carries
+        row messages on, unchanged)."""
         subscriber = self.session.declare_subscriber(
             key_expr, lambda sample: self._on_sample(kind, handler, sample, keep_payload))
         self._declared.append(subscriber)
@@ -281,7 +286,7 @@ class Bus:
         self.subscribe(key_expr, kind, box)
         return box
 
-    def _on_sample(self, kind: str | None, handler: Handler, sample: zenoh.Sample, keep_payload: bool = False) -> None:
+    def _on_sample(self, kind: Kind, handler: Handler, sample: zenoh.Sample, keep_payload: bool = False) -> None:
         if self._closed or sample.kind != zenoh.SampleKind.PUT:
             return
         key = str(sample.key_expr)
@@ -295,7 +300,7 @@ class Bus:
         else:
             self._deliver(kind, handler, key, payload, keep_payload)
 
-    def _deliver(self, kind: str | None, handler: Handler, key: str, payload: bytes, keep_payload: bool = False) -> None:
+    def _deliver(self, kind: Kind, handler: Handler, key: str, payload: bytes, keep_payload: bool = False) -> None:
         message = self._decode(kind, key, payload)
         if message is None:
             return
@@ -309,7 +314,12 @@ class Bus:
             if self._should_log("handler_error"):
                 log.exception("%s/%s: handler for %s on %s failed", self.role, self.node_id, kind, key)
 
-    def _decode(self, kind: str | None, key: str, payload: bytes) -> dict[str, Any] | None:
+    def _decode(self, kind: Kind, key: str, payload: bytes) -> dict[str, Any] | None:
+        if isinstance(kind, dict):
+            parsed = _parsed(key)
+            kind = kind.get(parsed.channel) if parsed is not None else None
+            if kind is None:
+                return None  # a channel this subscriber does not read
         try:
             message = decode(kind, payload, key_id=_key_id(key), q_bound=self.q_bound)
             if self.tick_guard is not None and message["kind"] in TICK_GUARDED_KINDS:

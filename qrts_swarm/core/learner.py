@@ -20,7 +20,9 @@ The two phases are loops over agents on scalars (`_observe_agents`, `_decide_age
 bottom. An agent process runs them as Python (one agent: ~14 us a tick, a third of the vectorised numpy
 they replace); the in-process engine compiles them with numba (`compiled=True`: 8 agents ~8 us instead
 of ~65), which the world loads anyway. Both give the same bits: IEEE arithmetic in the same order, no
-fused operations; tests/test_qrts.py checks them against eqs. 1-2 as core/qrts.py writes them.
+fused operations; tests/test_qrts.py checks them against eqs. 1-2 as core/qrts.py writes them. (A NaN
+reading would be passed over by the loop's comparisons where numpy's min/max propagate it; none occurs:
+the ray cast gives finite ranges or inf, and the codec refuses NaN.)
 """
 
 from __future__ import annotations
@@ -93,6 +95,14 @@ class Learners:
         self.deciding[agents] = False
         self.actions[agents] = STRAIGHT
 
+    def _views(self, q_swarm: np.ndarray) -> np.ndarray:
+        """(V, S, 3): a shared (S, 3) table as one view for every agent (V = 1), else one view per agent."""
+        q_swarm = np.asarray(q_swarm, dtype=np.float64)
+        if q_swarm.shape not in ((N_STATES, N_ACTIONS), (len(self.indices), N_STATES, N_ACTIONS)):
+            raise ValueError(f"swarm table of shape {q_swarm.shape}; expected ({N_STATES}, {N_ACTIONS}) or "
+                             f"({len(self.indices)}, {N_STATES}, {N_ACTIONS})")
+        return q_swarm[None] if q_swarm.ndim == 2 else q_swarm
+
     def observe(self, distances: np.ndarray, inside: np.ndarray, nearby: np.ndarray,
                 q_swarm: np.ndarray, training: bool = True) -> np.ndarray:
         """Phase 1: state s_t, reward r_t and, at a decision tick, the eq. 2 update of (s, a, r_t, s_t).
@@ -104,8 +114,12 @@ class Learners:
         Returns the state row each agent updated (A,) int64, -1 where none.
         """
         lr, sensors = self.cfg.learning, self.cfg.sensors
-        self._observe(np.asarray(distances, dtype=np.float64), np.asarray(inside, dtype=bool),
-                      np.asarray(nearby, dtype=bool), self.q_local, _per_agent(q_swarm), bool(training),
+        distances, inside = np.asarray(distances, dtype=np.float64), np.asarray(inside, dtype=bool)
+        nearby, n = np.asarray(nearby, dtype=bool), len(self.indices)
+        if distances.shape != (n, N_SENSORS) or inside.shape != (n,) or nearby.shape != (n,):
+            raise ValueError(f"observe: distances {distances.shape}, inside {inside.shape}, nearby {nearby.shape}; "
+                             f"expected ({n}, {N_SENSORS}), ({n},), ({n},)")  # the compiled loop checks no bounds
+        self._observe(distances, inside, nearby, self.q_local, self._views(q_swarm), bool(training),
                       sensors.near, sensors.mid, self.cfg.reward.distance_cap, *case_lookup(), *case_table(self.cfg.reward),
                       lr.alpha, lr.gamma, lr.beta, self.states, self.rewards, self.cases, self.sees_nothing, self.hold,
                       self.deciding, self.learning, self.pending_state, self.pending_action, self._changed)
@@ -124,15 +138,12 @@ class Learners:
         # drawn from in one call), written in place: u[:, 0] explore?, u[:, 1] which action.
         for i in self.deciding.nonzero()[0].tolist():
             self.rngs[i].random(out=self._uniform_rows[i])
-        self._decide(self.q_local, _per_agent(q_swarm), self._uniforms, lr.epsilon if training else lr.eval_epsilon,
+        self._decide(self.q_local, self._views(q_swarm), self._uniforms, lr.epsilon if training else lr.eval_epsilon,
                      lr.beta, lr.far_away_search, lr.step_delay, self.states, self.sees_nothing, self.hold,
                      self.deciding, self.actions, self.pending_state, self.pending_action)
         return self.actions.copy()
 
 
-def _per_agent(q_swarm: np.ndarray) -> np.ndarray:
-    """(V, S, 3): a shared (S, 3) table as one view for every agent (V = 1), else one view per agent."""
-    return q_swarm[None] if q_swarm.ndim == 2 else q_swarm
 
 
 def _observe_agents(distances, inside, nearby, q_local, q_swarm, training, near, mid, cap, cases_lookup, offsets,

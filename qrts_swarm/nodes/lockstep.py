@@ -72,12 +72,14 @@ class Lockstep:
         self.restarts = 0  # world restarts seen: tick numbers replay from the world's snapshot after each
         self._world_starts = world_starts
         self._starts_seen = world_starts.count if world_starts is not None else 0
+        self._after_restart = False
 
     def next_tick(self, apply: Apply) -> Message | None:
         """The next `tick` message newer than every one before, or None (nothing for a while, or another
         message: applied if its tick is reached, else kept)."""
         if self._world_starts is not None and self._world_starts.count != self._starts_seen:
             self._starts_seen = self._world_starts.count  # a restarted world counts from its snapshot again
+            self._after_restart = self.current >= 0  # mid-run: rows kept, or carried by the world that died, are gone
             self.current, self.kept, self.next = -1, {}, None
             self.restarts += 1
         if self.next is not None:
@@ -93,8 +95,10 @@ class Lockstep:
             return None
         if message["tick"] <= self.current:
             return None
-        if self.current >= 0 and message["tick"] > self.current + 1:  # ticks never seen (a partition, a restart):
-            self.unheard |= set(message["agents"]) | {keys.COORDINATOR_ID}  # their messages are re-fetched
+        if (self.current >= 0 and message["tick"] > self.current + 1) or self._after_restart:
+            # ticks never seen (a partition), or a restarted world: their senders' tables are re-fetched
+            self.unheard |= set(message["agents"]) | {keys.COORDINATOR_ID}
+            self._after_restart = False
         self.current = message["tick"]
         return message
 

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from qrts_swarm.bus import Bus, Inbox, Membership, SessionOptions, keys
-from qrts_swarm.bus.codec import MAX_PAYLOAD_BYTES
+from qrts_swarm.bus.codec import MAX_AGENTS, MAX_PAYLOAD_BYTES, Rejected
 from qrts_swarm.core.config import Config
 from qrts_swarm.core.dynamics import Violations
 from qrts_swarm.core.links import in_range
@@ -63,7 +63,8 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
     acts = Inbox()
     carrier = _RowCarrier(cfg, bus) if carries_rows(cfg) else None
     if carrier is not None and not carrier.coordinator:  # rows and acts through one callback, in sent order
-        bus.subscribe(keys.two_chunks_all(run_id), None, carrier.sorter(acts), keep_payload=True)
+        bus.subscribe(keys.two_chunks_all(run_id), {"act": "act", "q": "q_rows"}, carrier.sorter(acts),
+                      keep_payload=True)
     else:
         bus.subscribe(keys.act_all(run_id), "act", acts)
     bus.serve(keys.config(run_id), "reply", lambda: {"request_id": CONFIG_REQUEST, "ok": True,
@@ -108,7 +109,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             if carrier is not None:
                 fields["carried"] = carrier.take()
             bus.tick_guard.advance(tick)  # acts outside the window around this tick are refused
-            bus.put(tick_key, "tick", **fields)
+            _put_tick(bus, tick_key, fields, carrier)
             until = clock_start + (tick + 1) * period if cfg.clock == "realtime" else None
             _collect_acts(acts_barrier, tick, swarm, record, node, until)
             if carrier is not None:
@@ -128,6 +129,18 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
         node.finish({"ticks": tick, "late_ticks": record.late_ticks, "deadline_misses": record.deadline_misses,
                      **({"carried_dropped": carrier.dropped} if carrier is not None else {})})
     return tick
+
+
+def _put_tick(bus: Bus, key: str, fields: dict, carrier: "_RowCarrier | None") -> None:
+    """Put the tick; if what it carries makes it too big for the codec, put it without (counted, logged)."""
+    try:
+        bus.put(key, "tick", **fields)
+    except Rejected:
+        if carrier is None or not fields.get("carried"):
+            raise
+        carrier.dropped += len(fields.pop("carried"))
+        log.warning("world: tick %d with its carried rows is too big for a message; sent without them", fields["tick"])
+        bus.put(key, "tick", **fields)
 
 
 def _iterations(cfg: Config, first_tick: int):
@@ -355,10 +368,11 @@ class _RowCarrier:
         self.barrier = Lockstep(self.box, membership, stop, deadline_s, name="world")
 
     def collect(self, tick: int, until: float | None) -> None:
-        if self.coordinator:
+        if self.coordinator and (until is None or time.monotonic() < until):
             self.barrier.barrier(tick, {keys.COORDINATOR_ID}, "coordinator", self._take, until=until,
                                  grace_s=STALE_GRACE_S)
-        else:
+        else:  # p2p, or the realtime tick is over: what is in, without a wait
+            self.barrier.apply_kept(tick, self._take)
             self.payloads.extend(message["payload"] for _, message in self.box.drain())
 
     def _take(self, message: dict, on_time: bool) -> bool:
@@ -372,7 +386,7 @@ class _RowCarrier:
         self.dropped += len(self.payloads) - len(fitting)                               # is no sender of ours
         self.payloads, size, count = fitting, 0, 0
         for payload in self.payloads:
-            if size + len(payload) > CARRY_BUDGET:
+            if size + len(payload) > CARRY_BUDGET or count == MAX_AGENTS:  # the codec's bounds of `carried`
                 break
             size, count = size + len(payload), count + 1
         taken, self.payloads = self.payloads[:count], self.payloads[count:]
