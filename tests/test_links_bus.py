@@ -163,3 +163,13 @@ def test_the_world_carries_at_most_its_budget_a_tick_and_the_rest_on_the_next():
         assert carrier.take() == [b"y"] and carrier.dropped == dropped + 1
     finally:
         bus.close()
+
+
+def test_realtime_pipelined_coordinator_runs_carry_the_rows(tmp_path):
+    # with --clock realtime the world's tick ends on the clock: what the coordinator sent by then rides it
+    cfg = Config(agents=3, episodes=1, iterations=90, seed=2, aggregation="coordinator", links=LinkConfig(staleness=1),
+                 clock="realtime")
+    _bus_run(tmp_path / "bus", cfg, "--clock", "realtime")
+    agents = _agents(tmp_path / "bus")
+    assert all(a["ticks"] == 90 for a in agents)
+    assert sum(a["skipped"] for a in agents) < 0.1 * 3 * 90  # without carried rows every tick would skip
