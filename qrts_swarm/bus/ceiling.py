@@ -1,7 +1,7 @@
 """The transport's own ceiling: a bare replay of the bus engine's lockstep traffic, no learning, no physics.
 
     plan = Plan("coordinator", agents=8, staleness=0)
-    ticks_per_s = replay(plan, "zenoh", ticks=1000)     # or "pipes": the same loop over multiprocessing pipes
+    result = replay(plan, "zenoh", ticks=1000)   # {"ticks_per_s", "cpu_ms_per_tick"}; "pipes": the same over pipes
 
 What is replayed is what `qrts-swarm run --engine bus` sends each tick (nodes/agent.py, coordinator.py,
 world.py): the same processes (a router, the world, the coordinator, one per agent), the same keys and
@@ -12,6 +12,8 @@ one (default step delay: every other tick, all agents in phase here, the fastest
 waits after. The rows are the coordinator's `qsw_rows` (put once every `q_rows` t is in) or every peer's
 `q_rows` (p2p), of tick t - staleness. A payload carries its tick and sender in its first 9 bytes;
 receivers count, never decode. Zenoh deliveries go through callbacks into a queue, as `Bus` does.
+With `carried` (staleness >= 1) the world takes the rows as the engine does and the agents only the tick;
+the replay's p2p world subscribes to acts and rows on two subscribers, where the engine's uses one.
 """
 
 from __future__ import annotations
@@ -29,7 +31,8 @@ import numpy as np
 
 from qrts_swarm.bus import keys
 from qrts_swarm.bus.codec import encode
-from qrts_swarm.bus.session import SessionOptions, free_port, loopback_endpoint, open_session, run_router
+from qrts_swarm.bus.session import (SessionOptions, free_port, loopback_endpoint, open_session, run_router,
+                                    wait_for_listener)
 from qrts_swarm.core.state import N_ACTIONS
 
 HEADER = struct.Struct("<qB")  # tick, sender slot (255: world or coordinator)
@@ -37,6 +40,7 @@ NO_SLOT = 255
 RUN_ID = "ceiling"
 SETTLE_S = 0.5  # after every process is ready: declarations reach every peer (nodes/world.py SETTLE_S is 0.3)
 TRANSPORTS = ("zenoh", "pipes")
+ROUTER_READY_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -60,7 +64,6 @@ class Plan:
         qsw_rows = encode("qsw_rows", tick=10_000, states=np.arange(n), values=np.zeros((n, N_ACTIONS)), members=ids)
         carried = (len(qsw_rows) if self.aggregation == "coordinator" else n * len(q_rows)) if self.carried else 0
         return {"tick": len(tick) + carried, "act": len(act), "q_rows": len(q_rows), "qsw_rows": len(qsw_rows)}
-
 
     def messages_per_tick(self) -> dict[str, tuple[int, int]]:
         """kind -> (puts, deliveries) per tick: what `summary.json` -> bus -> out / in count for the engine
@@ -123,7 +126,7 @@ def _roles(plan: Plan) -> list[tuple[str, int]]:
 # -- one process ------------------------------------------------------------------------------------------
 
 class _Ends:
-    """Where a role's messages go and come from; `put(kind, tick)` and `take(timeout)` -> (kind, tick, slot)."""
+    """Where a role's messages go and come from; `put(kind, tick)`, and `take()` -> (kind, tick, slot), blocking."""
 
     def put(self, kind: str, tick: int) -> None:
         raise NotImplementedError
@@ -252,11 +255,12 @@ def replay(plan: Plan, transport: str, ticks: int, timeout_s: float = 120.0) -> 
     processes, router_stop = [], context.Event()
     try:
         if transport == "zenoh":
-            endpoint = loopback_endpoint(free_port())
+            port = free_port()
+            endpoint = loopback_endpoint(port)
             router = context.Process(target=run_router, args=(SessionOptions(listen=[endpoint]), router_stop))
             processes.append(router)
             router.start()
-            _wait_for_router(endpoint)
+            wait_for_listener(port, router.is_alive, ROUTER_READY_S, "the ceiling's router")
             for role, slot in _roles(plan):
                 processes.append(context.Process(target=_zenoh_process,
                                                  args=(plan, role, slot, ticks, endpoint, ready, go, results)))
@@ -302,17 +306,3 @@ def _get(box, processes: list, timeout_s: float):
                 raise RuntimeError(f"the ceiling's replay lost {', '.join(dead)}") from None
             if time.monotonic() > deadline:
                 raise RuntimeError(f"the ceiling's replay did not answer within {timeout_s:.0f} s") from None
-
-
-def _wait_for_router(endpoint: str, timeout_s: float = 10.0) -> None:
-    import socket
-
-    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            socket.create_connection((host, int(port)), timeout=0.2).close()
-            return
-        except OSError:
-            time.sleep(0.05)
-    raise RuntimeError(f"the ceiling's router at {endpoint} did not come up within {timeout_s:.0f} s")

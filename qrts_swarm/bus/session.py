@@ -2,6 +2,7 @@
 
     opts = SessionOptions(mode="peer", listen=[loopback_endpoint(free_port())])
     session = open_session(opts)          # always pair with session.close() (or use `with`)
+    wait_for_listener(port, router_process.is_alive, 10.0)   # a router just started: it listens, or it died
 
 A command line builds them from the values of the five options below with `SessionOptions.from_flags`
 (the `qrts-swarm` commands through cli/options.py's `bus_options`):
@@ -29,6 +30,7 @@ import re
 import signal
 import socket
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -90,6 +92,20 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
+
+
+def wait_for_listener(port: int, alive: Callable[[], bool], timeout_s: float, what: str = "the router") -> None:
+    """Return once something listens on 127.0.0.1:`port`; RuntimeError if `alive()` turns False first (the
+    process that should listen died) or after `timeout_s`."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if not alive():
+            raise RuntimeError(f"{what} exited before it listened on 127.0.0.1:{port}")
+        with socket.socket() as sock:
+            if sock.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.02)
+    raise RuntimeError(f"{what} did not listen on 127.0.0.1:{port} within {timeout_s:.0f} s")
 
 
 def check_endpoint(endpoint: str, option: str = "--connect", *, allow_port_zero: bool = True) -> str:

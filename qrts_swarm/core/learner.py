@@ -18,8 +18,8 @@ agent's own observations: an agent process reproduces the engine's agent bit for
 
 The two phases are loops over agents on scalars (`_observe_agents`, `_decide_agents`), read top to
 bottom. An agent process runs them as Python (one agent: ~14 us a tick, a third of the vectorised numpy
-they replace); the in-process engine compiles them with numba (`compiled=True`: 8 agents ~8 us instead
-of ~65), which the world loads anyway. Both give the same bits: IEEE arithmetic in the same order, no
+they replace); the in-process engine compiles them with numba (`compiled=True`: 8 agents ~14 us instead
+of ~70, docs/performance.md), which the world loads anyway. Both give the same bits: IEEE arithmetic in the same order, no
 fused operations; tests/test_qrts.py checks them against eqs. 1-2 as core/qrts.py writes them. (A NaN
 reading would be passed over by the loop's comparisons where numpy's min/max propagate it; none occurs:
 the ray cast gives finite ranges or inf, and the codec refuses NaN.)
@@ -54,6 +54,7 @@ class Learners:
                  compiled: bool = False):
         self.cfg = cfg
         self._observe, self._decide = _compiled_kernels() if compiled else (_observe_agents, _decide_agents)
+        self._cases = (*case_lookup(), *case_table(cfg.reward))  # the pose-case lookup and its rewards, once
         self.indices = np.array(list(indices), dtype=np.int64)
         n = len(self.indices)
         self.rngs = [agent_rng(seed, int(i)) for i in self.indices]
@@ -120,7 +121,7 @@ class Learners:
             raise ValueError(f"observe: distances {distances.shape}, inside {inside.shape}, nearby {nearby.shape}; "
                              f"expected ({n}, {N_SENSORS}), ({n},), ({n},)")  # the compiled loop checks no bounds
         self._observe(distances, inside, nearby, self.q_local, self._views(q_swarm), bool(training),
-                      sensors.near, sensors.mid, self.cfg.reward.distance_cap, *case_lookup(), *case_table(self.cfg.reward),
+                      sensors.near, sensors.mid, self.cfg.reward.distance_cap, *self._cases,
                       lr.alpha, lr.gamma, lr.beta, self.states, self.rewards, self.cases, self.sees_nothing, self.hold,
                       self.deciding, self.learning, self.pending_state, self.pending_action, self._changed)
         return self._changed.copy()
@@ -142,8 +143,6 @@ class Learners:
                      lr.beta, lr.far_away_search, lr.step_delay, self.states, self.sees_nothing, self.hold,
                      self.deciding, self.actions, self.pending_state, self.pending_action)
         return self.actions.copy()
-
-
 
 
 def _observe_agents(distances, inside, nearby, q_local, q_swarm, training, near, mid, cap, cases_lookup, offsets,

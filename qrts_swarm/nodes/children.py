@@ -5,12 +5,12 @@ from __future__ import annotations
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from qrts_swarm.bus.session import wait_for_listener
 from qrts_swarm.nodes.runtime import PARENT_ENV
 
 log = logging.getLogger("qrts_swarm.nodes.launcher")
@@ -79,12 +79,7 @@ class Children:
 
 
 def wait_for_port(port: int, children: Children) -> None:
-    deadline = time.monotonic() + ROUTER_READY_S
-    while time.monotonic() < deadline:
-        if not children.running("router"):
-            raise RuntimeError(f"the router exited; see {children.logs / 'router.log'}")
-        with socket.socket() as sock:
-            if sock.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.02)
-    raise RuntimeError(f"the router did not listen on 127.0.0.1:{port} within {ROUTER_READY_S:.0f} s")
+    try:
+        wait_for_listener(port, lambda: children.running("router"), ROUTER_READY_S)
+    except RuntimeError as exc:
+        raise RuntimeError(f"{exc}; see {children.logs / 'router.log'}") from None

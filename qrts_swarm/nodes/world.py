@@ -356,11 +356,11 @@ class _RowCarrier:
         self.dropped = 0  # payloads left out for want of room (never, below ~500 KB of rows a tick)
 
     def sorter(self, acts: Inbox):
-        """The handler of the p2p world's one subscription: acts to `acts`, rows here, the rest ignored."""
+        """The handler of the p2p world's one subscription (acts and rows only): acts to `acts`, rows here."""
         def sort(key: str, message: dict) -> None:
             if message["kind"] == "act":
                 acts(key, message)
-            elif message["kind"] == "q_rows":
+            else:
                 self.box(key, message)
         return sort
 
@@ -384,15 +384,17 @@ class _RowCarrier:
         them: the rest ride the tick after (a tick must stay under the codec's MAX_PAYLOAD_BYTES)."""
         fitting = [payload for payload in self.payloads if len(payload) <= CARRY_BUDGET]  # a row message that big
         self.dropped += len(self.payloads) - len(fitting)                               # is no sender of ours
-        self.payloads, size, count = fitting, 0, 0
-        for payload in self.payloads:
+        size = count = 0
+        for payload in fitting:
             if size + len(payload) > CARRY_BUDGET or count == MAX_AGENTS:  # the codec's bounds of `carried`
                 break
             size, count = size + len(payload), count + 1
-        taken, self.payloads = self.payloads[:count], self.payloads[count:]
-        while sum(map(len, self.payloads)) > 2 * CARRY_BUDGET:  # a backlog that never drains: the oldest go
-            self.payloads.pop(0)                                 # (their senders' tables are re-fetched)
+        taken, rest = fitting[:count], fitting[count:]
+        backlog = sum(map(len, rest))
+        while backlog > 2 * CARRY_BUDGET:  # a backlog that never drains: the oldest go (their tables are re-fetched)
+            backlog -= len(rest.pop(0))
             self.dropped += 1
+        self.payloads = rest
         return taken
 
 
