@@ -10,7 +10,7 @@ from hypothesis.extra.numpy import arrays
 
 from qrts_swarm.core.config import Config, LearningConfig
 from qrts_swarm.core.learner import Learners
-from qrts_swarm.core.qrts import q_learning_update, qrts_blend, qrts_update, swarm_aggregate
+from qrts_swarm.core.qrts import MEMBER_CAPACITY, MemberTables, q_learning_update, qrts_blend, qrts_update, swarm_aggregate
 from qrts_swarm.core.reward import reward
 from qrts_swarm.core.state import N_ACTIONS, N_STATES, encode_state, sensor_states
 from qrts_swarm.core.streams import agent_rng
@@ -322,3 +322,21 @@ def test_the_learners_loop_is_the_specification_bit_for_bit_compiled_or_not(view
             assert np.array_equal(learners.decide(own, training), spec["actions"])
             assert learners.q_local.tobytes() == spec["q"].tobytes(), t
     assert np.count_nonzero(spec["q"]) > 100
+
+
+@pytest.mark.parametrize("whole_table", [False, True])
+def test_member_tables_grow_past_their_capacity(whole_table):
+    """Members past the starting capacity join through set_rows / set_table (issue 22: index 8 out of bounds)."""
+    rng = np.random.default_rng(3)
+    n = 4 * MEMBER_CAPACITY + 1
+    given_tables = rng.normal(size=(n, N_STATES, N_ACTIONS))
+    swarm = MemberTables()
+    for i in range(n):
+        if whole_table:
+            swarm.set_table(f"a{i}", given_tables[i])
+        else:
+            swarm.set_rows(f"a{i}", np.arange(N_STATES), given_tables[i])
+    swarm.refresh()
+    assert swarm.ids == [f"a{i}" for i in range(n)]
+    np.testing.assert_array_equal(swarm.members(), given_tables)
+    np.testing.assert_array_equal(swarm.view, swarm_aggregate(given_tables))

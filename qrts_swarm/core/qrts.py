@@ -124,12 +124,14 @@ class MemberTables:
 
     def set_rows(self, member: str, states: np.ndarray, values: np.ndarray) -> None:
         if states.size:
-            self.tables[self.add(member), states] = values
+            i = self.add(member)  # first: add() may reallocate self.tables
+            self.tables[i, states] = values
             self._dirty[states] = True
 
     def set_table(self, member: str, table: np.ndarray) -> None:
         """Replace a member's whole table (a re-sync or a rebuild); every row is recomputed at the next refresh."""
-        self.tables[self.add(member)] = table
+        i = self.add(member)  # first: add() may reallocate self.tables
+        self.tables[i] = table
         self._dirty[:] = True
 
     def refresh(self) -> np.ndarray:
