@@ -10,10 +10,10 @@ from typing import Any
 import click
 
 
-def fail(message: str) -> None:
-    """One line on stderr, exit code 2 (the click convention for usage errors)."""
+def fail(message: str, code: int = 2) -> None:
+    """One line on stderr, exit code 2 (the click convention for usage errors) unless told (1: the run failed)."""
     click.echo(f"qrts-swarm: error: {message}", err=True)
-    sys.exit(2)
+    sys.exit(code)
 
 
 def read_json(path: str, flag: str, hint: str = "") -> Any:

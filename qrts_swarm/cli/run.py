@@ -45,6 +45,8 @@ def run(config_file, engine, out, quiet, deadline, **flags) -> None:
     for key in SUMMARY_KEYS:
         click.echo(f"{key:>16}: {summary.get(key)}")
     click.echo(f"{'run directory':>16}: {out}")
+    if summary.get("failure"):  # the supervisor gave up: what was learned is written, the run did not finish
+        fail(summary["failure"], code=1)
 
 
 def _draw_run_pictures(out: Path) -> None:

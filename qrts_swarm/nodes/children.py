@@ -28,7 +28,7 @@ class Children:
         self.logs.mkdir(parents=True, exist_ok=True)
 
     def start(self, name: str, args: list[str]) -> subprocess.Popen:
-        log_file = open(self.logs / f"{name}.log", "wb")
+        log_file = open(self.logs / f"{name}.log", "ab")  # a restart appends: the crash before it stays readable
         proc = subprocess.Popen([sys.executable, "-m", "qrts_swarm", *args], stdin=subprocess.DEVNULL,
                                 stdout=log_file, stderr=subprocess.STDOUT, env={**os.environ, PARENT_ENV: str(os.getpid())},
                                 process_group=0 if self.pgid is None else self.pgid)
@@ -37,13 +37,6 @@ class Children:
             self.pgid = proc.pid
         self.procs[name] = proc
         return proc
-
-    def check_started(self) -> None:
-        """Before the first tick every child must be alive; else one line naming its log."""
-        for name, proc in self.procs.items():
-            if proc.poll() is not None:
-                raise RuntimeError(f"{name} exited with code {proc.returncode} before the run began; "
-                                   f"see {self.logs / (name + '.log')}")
 
     def running(self, name: str) -> bool:
         return name in self.procs and self.procs[name].poll() is None

@@ -4,10 +4,10 @@
 
 Order: free port -> router -> run.json -> coordinator, agents, world (each `python -m qrts_swarm ...`,
 all in one process group, nodes/children.py, started before this process opens its own session) ->
-progress from the world's metrics, while nodes/supervisor.py answers `ctl` directives -> when the
-world ends (or Ctrl-C): query every table, SIGTERM the rest (they checkpoint), SIGKILL what is left
-after a grace period -> summary.json and the run directory (nodes/run_summary.py). A world that dies
-by a signal ends nothing: the run goes on when a world is spawned again (it resumes from its snapshot).
+progress from the world's metrics, while nodes/supervisor.py restarts what crashes and nodes/ctl_server.py
+answers `ctl` directives -> when the world ends (or Ctrl-C, or the supervisor gives up): query every table,
+SIGTERM the rest (they checkpoint), SIGKILL what is left after a grace period -> summary.json and the run
+directory (nodes/run_summary.py), with every crash and restart. A crashed world resumes from its snapshot.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from qrts_swarm.core.config import Config
 from qrts_swarm.engine import rundir
 from qrts_swarm.engine.run import ProgressBar, new_run_id
 from qrts_swarm.nodes.children import Children, wait_for_port
+from qrts_swarm.nodes.ctl_server import ControlServer
 from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S
 from qrts_swarm.nodes.run_config import run_q_bound
 from qrts_swarm.nodes.run_summary import collect_tables, write_run
@@ -51,7 +52,7 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
                                          "endpoint": endpoint, "config": cfg.to_dict(), "launcher_pid": os.getpid()})
     interrupted = {"flag": False}
     previous = signal.signal(signal.SIGINT, lambda *_: interrupted.update(flag=True))
-    children, supervisor, bus = Children(out), None, None
+    children, control, bus = Children(out), None, None
     common = ["--run", run_id, "--mode", "peer", "--listen", "tcp/127.0.0.1:0", "--connect", endpoint, "--out",
               str(out), "--config", str(out / "run.json"), "--deadline", str(deadline_s)]
     commands: dict[str, Callable[[str], list[str]]] = {
@@ -59,23 +60,24 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
         "coordinator": lambda _: ["coordinator", *common, "--checkpoint-every", str(checkpoint_every)],
         "world": lambda _: ["world", *common],
         "router": lambda _: ["router", "--listen", endpoint]}
+    supervisor = Supervisor(children, commands)
     start = time.perf_counter()
     try:
-        children.start("router", commands["router"]("router"))
+        supervisor.start("router")
         wait_for_port(port, children)
         if cfg.aggregation == "coordinator":
-            children.start("coordinator", commands["coordinator"]("coordinator"))
+            supervisor.start("coordinator")
         for agent in (f"a{i}" for i in range(cfg.agents)):
-            children.start(agent, commands["agent"](agent))
-        children.start("world", commands["world"]("world"))
+            supervisor.start(agent)
+        supervisor.start("world")
         bus = Bus.open(SessionOptions(mode="client", connect=[endpoint]), run_id, "launcher", keys.LAUNCHER_ID,
                        q_bound=run_q_bound(cfg), token=False)
         world_metrics = Inbox()
         bus.subscribe(keys.metrics(run_id, "world", keys.WORLD_ID), "metrics", world_metrics)
-        supervisor = Supervisor(bus, children, commands)
+        control = ControlServer(bus, supervisor)
         bus.declare_token()
-        _follow(cfg, children, supervisor, world_metrics, progress, interrupted)
-        if interrupted["flag"]:
+        _follow(cfg, children, control, world_metrics, progress, interrupted)
+        if interrupted["flag"] or supervisor.failure is not None:
             children.stop(["world"])  # the world writes its record on SIGTERM
         tables = collect_tables(bus, cfg)
         # The launcher's own rejections (on the world's metrics key) belong in summary.json's "bus" too.
@@ -90,22 +92,25 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
         children.kill_all()
         signal.signal(signal.SIGINT, previous)
     return write_run(cfg, out, run_id, endpoint, tables, time.perf_counter() - start, interrupted["flag"],
-                     supervisor.faults)
+                     control.faults if control is not None else [], supervision=supervisor.report())
 
 
-def _follow(cfg: Config, children: Children, supervisor: Supervisor, world_metrics: Inbox, progress: bool,
+def _follow(cfg: Config, children: Children, control: ControlServer, world_metrics: Inbox, progress: bool,
             interrupted: dict[str, bool]) -> None:
-    """Until the world is done (or Ctrl-C): answer ctl directives, show the world's progress and MCR."""
-    started, last_mcr = False, None
+    """Until the world is done (or Ctrl-C, or a failure): answer ctl directives, restart what crashed, show the
+    world's progress and MCR. Before the first tick a child that exits is a start-up error (one line, its log)."""
+    started, last_mcr, supervisor = False, None, control.supervisor
     with ProgressBar(progress, cfg.episodes * cfg.iterations) as report:
-        while not supervisor.world_done() and not interrupted["flag"]:
+        while not supervisor.done() and supervisor.failure is None and not interrupted["flag"]:
             item = world_metrics.get(0.05)
-            supervisor.serve_requests()
+            control.serve_requests()
             started = started or item is not None
             if not started:
-                children.check_started()
+                supervisor.check_started()
+            else:
+                supervisor.watch(control.tick)
             if item is not None:
-                supervisor.tick = item[1]["tick"]
+                control.tick = item[1]["tick"]
             if item is not None and report is not None and item[1].get("mcr") is not None:
                 last_mcr = item[1]["mcr"]
                 report(item[1]["tick"], last_mcr)

@@ -33,7 +33,8 @@ def collect_tables(bus: Bus, cfg: Config) -> dict[str, Any]:
 
 
 def write_run(cfg: Config, out: Path, run_id: str, endpoint: str, tables: dict[str, Any], wall_s: float,
-           interrupted: bool, faults: list[dict[str, Any]] | None = None) -> dict:
+           interrupted: bool, faults: list[dict[str, Any]] | None = None,
+           supervision: dict[str, Any] | None = None) -> dict:
     record = load_record(out)
     meta, arrays = record if record is not None else ({"ticks": 0, "robot_ids": [], "members": []}, {})
     ids = sorted(set(meta["robot_ids"]) | set(tables["agents"]), key=agent_index)
@@ -69,6 +70,7 @@ def write_run(cfg: Config, out: Path, run_id: str, endpoint: str, tables: dict[s
     summary.update(interrupted=interrupted, launcher_wall_s=round(wall_s, 3), endpoint=endpoint, agent_ids=ids, table_source=table_source,
                    q_swarm_matches_members=bool(np.array_equal(q_swarm, global_table)),
                    late_ticks=meta.get("late_ticks", 0), deadline_misses=meta.get("deadline_misses", 0))
+    summary.update(supervision or {})  # the launcher's crashes, restarts and failure (nodes/supervisor.py)
     write_results(out, result, summary)
     return summary
 

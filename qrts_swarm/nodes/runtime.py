@@ -39,6 +39,23 @@ def setup_logging() -> None:
 
 
 PARENT_ENV = "QRTS_SWARM_PARENT_PID"  # set by the launcher: its children stop when it is gone
+# Test only: "a1@300" makes node a1 raise once it publishes metrics at tick >= 300, once per run directory
+# (a marker in <out>/logs/); "a1@300:always" raises in every process of a1 that gets there.
+CRASH_ENV = "QRTS_SWARM_TEST_CRASH"
+
+
+class InjectedCrash(RuntimeError):
+    """The test-only crash of CRASH_ENV."""
+
+
+def crash_plan(node_id: str, environ: dict[str, str] | None = None) -> tuple[int, bool] | None:
+    """(tick, always) for this node from CRASH_ENV ("id@tick[:always]", comma-separated), else None."""
+    for item in (environ if environ is not None else os.environ).get(CRASH_ENV, "").split(","):
+        target, _, when = item.strip().partition("@")
+        if target == node_id and when:
+            tick, _, mode = when.partition(":")
+            return int(tick), mode == "always"
+    return None
 
 
 def watch_parent(stop: threading.Event) -> None:
@@ -72,6 +89,7 @@ class NodeRuntime:
         self._host, self._pid = socket.gethostname(), os.getpid()
         self.faults_applied = 0
         self._cpu_at_loop: float | None = None
+        self._crash = crash_plan(bus.node_id)
         bus.subscribe(keys.fault(bus.run_id), "fault", self._on_fault)  # before the token: directives reach us
 
     def loop_started(self) -> None:
@@ -89,6 +107,8 @@ class NodeRuntime:
         return time.monotonic() - self._last_metrics >= METRICS_EVERY_S
 
     def publish_metrics(self, tick: int, now: float | None = None, **figures: float) -> None:
+        if self._crash is not None and tick >= self._crash[0]:
+            self._inject_crash(tick)
         now = time.monotonic() if now is None else now
         elapsed = now - self._last_metrics if self._last_metrics else now - self.started
         rate = (tick - self._ticks_at_last) / elapsed if elapsed > 0 else 0.0
@@ -106,6 +126,17 @@ class NodeRuntime:
                          **totals, **fields)
         except Exception:  # metrics are best effort; the loop must go on
             log.exception("%s/%s: cannot publish metrics", self.bus.role, self.bus.node_id)
+
+    def _inject_crash(self, tick: int) -> None:
+        at, always = self._crash
+        self._crash = None
+        if not always and self.out is not None:
+            marker = self.out / "logs" / f"{self.bus.node_id}.crashed-at-{at}"
+            if marker.exists():
+                return
+            marker.parent.mkdir(parents=True, exist_ok=True)
+            marker.touch()
+        raise InjectedCrash(f"{self.bus.role} {self.bus.node_id}: injected crash at tick {tick} ({CRASH_ENV})")
 
     def _on_fault(self, _key: str, message: dict[str, Any]) -> None:
         """Apply a fault directive to this node's bus (Zenoh's thread) and reply; a bad one is answered, not raised."""

@@ -1,165 +1,168 @@
-"""The launcher's control server: answers `ctl` directives sent to `ctl/req/launcher` (list, spawn, kill,
-stop, cont; docs/operations.md) on `ctl/reply/<request_id>`, and records every fault directive and
-process signal for summary.json "faults". It also keeps the router up: a router that dies is started
-again on the same endpoint (every node's session reconnects to it), and `stop` with `for_s` sends
-SIGCONT itself after that long (a stopped router could not carry the `cont`)."""
+"""The launcher's supervision of every child it started: router, world, coordinator and agents, one policy.
+
+    supervisor = Supervisor(children, commands, out)
+    while not supervisor.done() and supervisor.failure is None:
+        supervisor.watch(world_tick)          # classify each exit once; restart what crashed
+
+Each exit of a child is classified once:
+- finished: exit code 0 (the world at the run's end, a node after SIGTERM);
+- ordered: a kill or term sent through `ctl` (ctl_server.py): the operator's will. An agent has left; a world
+  or coordinator waits for `ctl spawn` (at most GONE_S, then the run fails); the router is started again;
+- left: an agent stopped by SIGKILL/SIGTERM/SIGINT/SIGHUP from outside (a robot losing power is churn);
+- crashed: anything else, an error exit (a traceback) or a signal nobody ordered for the world, coordinator or
+  router. A crash is logged with the last line of the traceback, recorded (`crashes` in summary.json) and
+  restarted with the node's own command (the world resumes from its snapshot, the coordinator and an agent
+  from their checkpoints) up to MAX_CRASHES times per node; one more and the run fails. It also fails when
+  no agent is left for NO_AGENT_GRACE_S. A failure is one line naming the node, the cause and its log.
+"""
 
 from __future__ import annotations
 
-import os
+import logging
 import signal
-import socket
 import time
-from typing import Any
+from pathlib import Path
+from typing import Any, Callable
 
-from qrts_swarm.bus import Bus, Inbox, Membership, keys
 from qrts_swarm.nodes.children import Children
-from qrts_swarm.nodes.run_config import agent_index
 
-WORLD_GONE_S = 120.0  # a world killed by a signal and not spawned again within this long ends the run
-CTL_OPS = ("list", "spawn", "kill", "stop", "cont")
-SIGNALS = {"kill": signal.SIGKILL, "stop": signal.SIGSTOP, "cont": signal.SIGCONT, "term": signal.SIGTERM}
+log = logging.getLogger("qrts_swarm.nodes.launcher")
+MAX_CRASHES = 3  # restarts per node; the next crash of that node ends the run
+GONE_S = 120.0  # a world or coordinator killed through ctl and not spawned again within this long ends the run
+NO_AGENT_GRACE_S = 10.0  # time to `ctl spawn` an agent after the last one is gone
+LEFT_BY_SIGNAL = {signal.SIGKILL, signal.SIGTERM, signal.SIGINT, signal.SIGHUP}
+CAUSE_CHARS = 300
+
+
+def role_of(name: str) -> str:
+    """A child's role from its name: router, world, coordinator, else an agent id."""
+    return name if name in ("router", "world", "coordinator") else "agent"
+
+
+def crash_cause(log_file: Path, returncode: int) -> str:
+    """The last line of the last traceback in a node's log (else its last line), after the signal if any."""
+    try:
+        with open(log_file, "rb") as f:
+            f.seek(0, 2)
+            f.seek(max(0, f.tell() - 64 * 1024))
+            lines = [line.rstrip() for line in f.read().decode(errors="replace").splitlines()]
+    except OSError:
+        lines = []
+    lines = [line for line in lines if line.strip()]
+    starts = [i for i, line in enumerate(lines) if line.startswith("Traceback (most recent call last)")]
+    after = lines[starts[-1] + 1:] if starts else []
+    raised = next((line for line in after if not line[:1].isspace()), None)
+    text = raised or (lines[-1] if lines else "no output")
+    if returncode < 0:
+        try:
+            name = signal.Signals(-returncode).name
+        except ValueError:
+            name = f"signal {-returncode}"
+        text = f"killed by {name}" + ("" if raised is None else f" after: {text}")
+    return text[:CAUSE_CHARS]
 
 
 class Supervisor:
-    """The launcher's answers to `ctl` directives: spawn, kill, stop, cont one node, list every node.
+    """Watches the launcher's children; restarts crashed ones a bounded number of times; else `failure`."""
 
-    list merges the bus's Membership with this process table and the nodes' metrics (pid, host), so an
-    agent started by hand in another shell is listed too (started_by "external") and can be signalled
-    when it runs on this host.
-    """
-
-    def __init__(self, bus: Bus, children: Children, commands: dict[str, Any]):
-        self.bus, self.children, self.commands = bus, children, commands
-        self.requests, self.fault_requests, self.metrics = Inbox(), Inbox(), Inbox()
-        bus.subscribe(keys.ctl(bus.run_id, keys.LAUNCHER_ID), "ctl", self.requests)
-        bus.subscribe(keys.ctl(bus.run_id, keys.ALL_TARGETS), "ctl", self.requests)
-        bus.subscribe(keys.fault(bus.run_id), "fault", self.fault_requests)
-        bus.subscribe(keys.metrics_all(bus.run_id), "metrics", self.metrics)
-        self.membership = Membership(bus)
-        self.seen: dict[tuple[str, str], dict[str, Any]] = {}  # latest metrics per (role, id)
-        self.faults: list[dict[str, Any]] = []
+    def __init__(self, children: Children, commands: dict[str, Callable[[str], list[str]]],
+                 live_agents: Callable[[], list[str]] = lambda: []):
+        self.children, self.commands, self.live_agents = children, commands, live_agents
+        self.crashes: list[dict[str, Any]] = []
+        self.restarts: list[dict[str, Any]] = []
+        self.failure: str | None = None
+        self.ordered: dict[int, str] = {}  # pid -> the ctl op that signalled it (kill, term)
+        self.node_metrics: Callable[[str], dict | None] = lambda _name: None  # a node's last metrics, if seen
         self.tick = 0
-        self._world_gone_at: float | None = None
-        self._host = socket.gethostname()
-        self._answered: dict[str, dict[str, Any]] = {}  # request_id -> reply (bounded)
-        self._cont_at: dict[str, float] = {}  # node id -> when to SIGCONT it (`stop` with `for_s`)
-        self.router_restarts = 0
+        self._classified: set[int] = set()
+        self._gone: dict[str, tuple[float, int]] = {}  # world/coordinator killed through ctl: (since, tick)
+        self._no_agent_since: tuple[float, int] | None = None  # (since, tick): no agent running nor on the bus
 
-    def world_done(self) -> bool:
-        """The world ended by itself (exit code 0, or never started), or died and was not spawned again in time."""
-        proc = self.children.procs.get("world")
-        if proc is None or proc.poll() is None:
-            self._world_gone_at = None
-            return proc is None
-        if proc.returncode >= 0:
-            return True
-        self._world_gone_at = self._world_gone_at or time.monotonic()
-        return time.monotonic() - self._world_gone_at > WORLD_GONE_S
+    def start(self, name: str) -> Any:
+        """Start (or start again) child `name` with its role's command."""
+        self._gone.pop(name, None)
+        return self.children.start(name, self.commands[role_of(name)](name))
 
-    def keep_up(self) -> None:
-        """SIGCONT the nodes whose timed stop is over; start a dead router again."""
-        now = time.monotonic()
-        for node_id in [n for n, at in self._cont_at.items() if at <= now]:
-            del self._cont_at[node_id]
-            try:
-                os.kill(self._pid_of(node_id), signal.SIGCONT)
-            except (ValueError, ProcessLookupError):
-                pass
-        router = self.children.procs.get("router")
-        if router is not None and router.poll() is not None and "router" in self.commands:
-            self.children.start("router", self.commands["router"]("router"))
-            self.router_restarts += 1
-            self.faults.append({"time": round(time.time(), 3), "tick": self.tick, "op": "restart",
-                                "args": {"id": "router", "exit_code": router.returncode},
-                                "request_id": f"router-restart-{self.router_restarts}", "via": "launcher"})
-
-    def serve_requests(self) -> None:
-        self.keep_up()
-        for _, message in self.metrics.drain():
-            self.seen[(message["role"], message["id"])] = message
-        for _, message in self.fault_requests.drain():
-            if all(f["request_id"] != message["request_id"] for f in self.faults[-50:]):  # a client re-sends
-                self.faults.append({"time": round(time.time(), 3), "tick": self.tick, "op": message["op"],
-                                    "args": message["args"], "request_id": message["request_id"], "via": "fault"})
-        for _, message in self.requests.drain():
-            cached = self._answered.get(message["request_id"])
-            if cached is not None:  # a re-sent request: the same answer, not a second action
-                self.bus.put(keys.ctl_reply(self.bus.run_id, message["request_id"]), "reply", **cached)
-                continue
-            try:
-                result = self.handle(message["op"], message["args"])
-                reply = {"ok": True, "result": result}
-            except (KeyError, TypeError, ValueError, OSError) as exc:  # a bad directive is answered, never raised
-                reply = {"ok": False, "error": str(exc)[:1000]}
-            if message["op"] != "list":
-                self.faults.append({"time": round(time.time(), 3), "tick": self.tick, "op": message["op"],
-                                    "args": message["args"], "request_id": message["request_id"], "via": "ctl",
-                                    "ok": reply["ok"]})
-            reply["request_id"] = message["request_id"]
-            self._answered[message["request_id"]] = reply
-            while len(self._answered) > 256:
-                self._answered.pop(next(iter(self._answered)))
-            self.bus.put(keys.ctl_reply(self.bus.run_id, message["request_id"]), "reply", **reply)
-
-    def handle(self, op: str, args: dict[str, Any]) -> dict[str, Any]:
-        if op == "list":
-            return {"members": self.members(), "tick": self.tick}
-        if op == "spawn":
-            role = str(args.get("role", "agent"))
-            if role not in self.commands:
-                raise ValueError(f"role {role!r}: spawn one of {', '.join(self.commands)}")
-            node_id = keys.check_id(str(args.get("id") or self._fresh_id()), "agent id") if role == "agent" else role
-            if self.children.running(node_id) or node_id in self.membership.ids(role):
-                raise ValueError(f"{node_id} is already running; kill it first or pick another id")
-            proc = self.children.start(node_id, self.commands[role](node_id))
-            return {"id": node_id, "role": role, "pid": proc.pid}
-        if op in SIGNALS:
-            node_id = str(args["id"])
-            pid = self._pid_of(node_id)
-            os.kill(pid, SIGNALS[op])
-            if op == "stop" and args.get("for_s") is not None:
-                self._cont_at[node_id] = time.monotonic() + float(args["for_s"])
-            return {"id": node_id, "pid": pid, "signal": SIGNALS[op].name}
-        raise ValueError(f"unknown ctl op {op!r}: use one of {', '.join(CTL_OPS)}")
-
-    def members(self) -> list[dict[str, Any]]:
-        """Every node known from tokens, this process table or metrics: id, role, pid, host, alive, started_by."""
-        rows: dict[str, dict[str, Any]] = {}
-        for member in self.membership.history():
-            if member.role != "monitor":  # the ops tools themselves (monitor, ctl, fault sessions)
-                rows[member.node_id] = {"id": member.node_id, "role": member.role, "alive": member.alive}
-        rows[keys.LAUNCHER_ID] = {"id": keys.LAUNCHER_ID, "role": "launcher", "alive": True, "pid": os.getpid(),
-                             "host": self._host, "running": True, "started_by": "self"}
-        for (role, node_id), metrics in self.seen.items():
-            rows.setdefault(node_id, {"id": node_id, "role": role, "alive": False}).update(
-                pid=metrics["pid"], host=metrics["host"], last_metrics=metrics["time"])
+    def check_started(self) -> None:
+        """Before the first tick every child must be alive: a start-up error is not restarted but reported."""
         for name, proc in self.children.procs.items():
-            row = rows.setdefault(name, {"id": name, "role": "router" if name == "router" else
-                                         ("agent" if name not in ("world", "coordinator") else name), "alive": False})
-            row.update(pid=proc.pid, host=self._host, running=proc.poll() is None, started_by="launcher")
-            if name == "router":
-                row["alive"] = proc.poll() is None
-        for row in rows.values():
-            row.setdefault("started_by", "external")
-            row.setdefault("pid", None)
-            row.setdefault("host", None)
-        return sorted(rows.values(), key=lambda r: (r["role"], agent_index(r["id"]) if r["role"] == "agent" else 0, r["id"]))
+            if proc.poll() is not None:
+                raise RuntimeError(f"{name} exited with code {proc.returncode} before the run began: "
+                                   f"{crash_cause(self._log(name), proc.returncode)}; see {self._log(name)}")
 
-    def _pid_of(self, node_id: str) -> int:
-        proc = self.children.procs.get(node_id)
-        if proc is not None and proc.poll() is None:
-            return proc.pid
-        for (_, seen_id), metrics in self.seen.items():
-            if seen_id == node_id:
-                if metrics["host"] != self._host:
-                    raise ValueError(f"{node_id} runs on {metrics['host']}, not on this host; signal it there")
-                return int(metrics["pid"])
-        raise ValueError(f"no process {node_id!r} known to this launcher (see `qrts-swarm ctl list`)")
+    def done(self) -> bool:
+        """The world ended the run itself (exit code 0), or none was started."""
+        proc = self.children.procs.get("world")
+        return proc is None or proc.poll() == 0
 
-    def _fresh_id(self) -> str:
-        known = set(self.children.procs) | {m.node_id for m in self.membership.history()}
-        k = 0
-        while f"a{k}" in known:
-            k += 1
-        return f"a{k}"
+    def watch(self, tick: int) -> None:
+        """Classify every new exit (restart a crash, or fail), and check that a world and an agent remain."""
+        self.tick = tick
+        for name, proc in list(self.children.procs.items()):
+            if proc.poll() is not None and proc.pid not in self._classified:
+                self._classified.add(proc.pid)
+                self._exited(name, proc.pid, proc.returncode)
+        now = time.monotonic()
+        for name, (since, tick_gone) in self._gone.items():
+            if now - since > GONE_S:
+                self._fail(f"{name} was killed through ctl at tick {tick_gone} and not spawned again within "
+                           f"{GONE_S:.0f} s (`qrts-swarm ctl spawn --role {name}`); see {self._log(name)}")
+        if any(self.children.running(n) for n in self.children.procs if role_of(n) == "agent") or self.live_agents():
+            self._no_agent_since = None
+        elif self._no_agent_since is None:
+            self._no_agent_since = (now, self.tick)
+        elif now - self._no_agent_since[0] > NO_AGENT_GRACE_S:
+            last = next((c for c in reversed(self.crashes) if c["role"] == "agent"), None)
+            why = f"; the last crash: {last['id']} at tick {last['tick']}: {last['cause']}; see {last['log']}" if last else ""
+            self._fail(f"no agent is left since tick {self._no_agent_since[1]} (for {NO_AGENT_GRACE_S:.0f} s){why}")
+
+    def _exited(self, name: str, pid: int, code: int) -> None:
+        role, ordered = role_of(name), self.ordered.pop(pid, None)
+        if code == 0 or (role == "agent" and (ordered is not None or -code in LEFT_BY_SIGNAL)):
+            return  # finished, or an agent that left the swarm: churn, not a crash
+        if ordered is not None and role != "router":
+            self._gone[name] = (time.monotonic(), self.tick)  # chaos or an operator spawns it again
+            return
+        if ordered is not None:  # the router carries every session: start it again on the same endpoint
+            self._restart(name, role, f"killed through ctl ({ordered})", crash=None)
+            return
+        own = self.node_metrics(name)  # its own last tick if this process published one, else the world's
+        tick = int(own["tick"]) if own is not None and own.get("pid") == pid else self.tick
+        crash = {"time": round(time.time(), 3), "role": role, "id": name, "tick": tick,
+                 "exit_code": code, "cause": crash_cause(self._log(name), code), "log": str(self._log(name))}
+        self.crashes.append(crash)
+        count = sum(1 for c in self.crashes if c["id"] == name)
+        log.warning("%s crashed at tick %s (exit code %s): %s; see %s", name, crash["tick"], code, crash["cause"],
+                    crash["log"])
+        if count > MAX_CRASHES:
+            crash["restarted"] = False
+            self._fail(f"{name} ({role}) crashed {count} times, the last at tick {crash['tick']}: {crash['cause']}; "
+                       f"see {crash['log']}")
+            return
+        self._restart(name, role, crash["cause"], crash)
+
+    def _restart(self, name: str, role: str, cause: str, crash: dict[str, Any] | None) -> None:
+        try:
+            proc = self.start(name)
+        except OSError as exc:
+            self._fail(f"{name} ({role}) could not be started again: {exc}; see {self._log(name)}")
+            return
+        if crash is not None:
+            crash["restarted"] = True
+        tick = self.tick if crash is None else max(self.tick, crash["tick"])
+        self.restarts.append({"time": round(time.time(), 3), "tick": tick, "role": role, "id": name,
+                              "pid": proc.pid, "cause": cause})
+        log.warning("%s started again (pid %d) after: %s", name, proc.pid, cause)
+
+    def _fail(self, message: str) -> None:
+        if self.failure is None:
+            self.failure = message
+            log.error("giving up: %s", message)
+
+    def _log(self, name: str) -> Path:
+        return self.children.logs / f"{name}.log"
+
+    def report(self) -> dict[str, Any]:
+        """summary.json's supervision fields."""
+        return {"crashes": self.crashes, "restarts": self.restarts, "failure": self.failure,
+                **({"status": "failed"} if self.failure is not None else {})}

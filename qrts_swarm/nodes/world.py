@@ -318,9 +318,10 @@ def _wait_to_start(cfg: Config, membership: Membership, node: NodeRuntime, timeo
     needed = [("agent", 1 if resuming else cfg.agents)] + ([("coordinator", 1)] if cfg.aggregation == "coordinator" else [])
     for role, count in needed:
         while not membership.wait_for(role, count, timeout=0.2):
-            if node.stop.is_set() or time.monotonic() > deadline:
-                log.error("world: %s %s(s) did not join within %.0f s; stopping", count, role, timeout)
+            if node.stop.is_set():
                 return False
+            if time.monotonic() > deadline:  # an error exit, so the launcher reports it (not a finished run)
+                raise RuntimeError(f"world: {count} {role}(s) did not join within {timeout:.0f} s")
     node.stop.wait(SETTLE_S)
     return not node.stop.is_set()
 
