@@ -99,11 +99,11 @@ def _world_state(n_robots: int = 3):
     from qrts_swarm.core.config import Config
     from qrts_swarm.core.streams import world_rng
     from qrts_swarm.core.world import World
-    from qrts_swarm.nodes.world import _Record
+    from qrts_swarm.nodes.world_record import Record
     world = World(Config(agents=n_robots), n_robots, world_rng(4))
     world.reset()
     world.step(np.array([0, 1, 2][:n_robots]))
-    record = _Record(100)
+    record = Record(100)
     for i in range(n_robots):
         record.join(f"a{i}", i, 0)
     record.late_ticks, record.late_acts, record.deadline_misses = 2, 3, 1
@@ -111,55 +111,55 @@ def _world_state(n_robots: int = 3):
 
 
 def _robots(world, join_rng, robots, members, last_actions):
-    """The world node's robot state (nodes.world._Robots) as _save_snapshot reads it."""
+    """The world node's robot state (nodes.world._Robots) as save_snapshot reads it."""
     import types
     return types.SimpleNamespace(world=world, join_rng=join_rng, robots=robots, members=members,
                                  last_actions=last_actions)
 
 
 def test_world_snapshot_round_trips_exactly_as_json(tmp_path):
-    from qrts_swarm.nodes import world as world_node
+    from qrts_swarm.nodes import world_record
     world, record = _world_state()
     join_rng = np.random.default_rng([0, 7])
     join_rng.random(5)
     robots = {"a0": 0, "a1": 1, "a2": 2}
-    world_node._save_snapshot(tmp_path, "run1", record, 0, 40, 0, 40,
+    world_record.save_snapshot(tmp_path, "run1", record, 0, 40, 0, 40,
                               _robots(world, join_rng, robots, ["a0", "a1", "a2"], np.array([2, 0, 1])))
     assert not list(tmp_path.rglob("*.pkl"))
-    fresh = world_node._Record(100)
-    state = world_node._load_snapshot(tmp_path, "run1", fresh)
+    fresh = world_record.Record(100)
+    state = world_record.load_snapshot(tmp_path, "run1", fresh)
     assert np.array_equal(state["poses"], world.poses) and state["poses"].dtype == np.float64
     assert state["rng"] == world.rng.bit_generator.state and state["join_rng"] == join_rng.bit_generator.state
     assert state["violations"] == world.violations and np.array_equal(state["avoiding_ticks"], world.avoiding_ticks)
     assert state["last_actions"].tolist() == [2, 0, 1] and state["robots"] == robots and state["tick"] == 40
     assert fresh.members == record.members and fresh.robot_ids == record.robot_ids
     assert (fresh.late_ticks, fresh.late_acts, fresh.deadline_misses) == (2, 3, 1)
-    assert world_node._load_snapshot(tmp_path, "another-run", world_node._Record(100)) is None
+    assert world_record.load_snapshot(tmp_path, "another-run", world_record.Record(100)) is None
 
 
 @pytest.mark.parametrize("content", [b"\x80\x04pickled", "wrong-typed poses", b'{"schema": "qrts-swarm/world-snapshot/2"',
                                      b"[1, 2]"], ids=["pickle", "wrong-typed", "truncated", "not-a-map"])
 def test_a_corrupt_world_snapshot_is_one_warning_and_a_fresh_start(tmp_path, caplog, content):
-    from qrts_swarm.nodes import world as world_node
+    from qrts_swarm.nodes import world_record
     world, record = _world_state()
-    world_node._save_snapshot(tmp_path, "run1", record, 0, 40, 0, 40,
+    world_record.save_snapshot(tmp_path, "run1", record, 0, 40, 0, 40,
                               _robots(world, np.random.default_rng(1), {"a0": 0, "a1": 1, "a2": 2}, ["a0", "a1", "a2"],
                                       np.array([2, 0, 1])))
-    snapshot = world_node.snapshot_dir(tmp_path) / world_node.SNAPSHOT_FILE
+    snapshot = world_record.snapshot_dir(tmp_path) / world_record.SNAPSHOT_FILE
     good = snapshot.read_bytes()
     damaged = good.replace(b'"poses": [[', b'"poses": [["x", ') if content == "wrong-typed poses" else content
     snapshot.write_bytes(damaged)
     with caplog.at_level(logging.WARNING):
-        assert world_node._load_snapshot(tmp_path, "run1", world_node._Record(100)) is None
+        assert world_record.load_snapshot(tmp_path, "run1", world_record.Record(100)) is None
     if content != b"[1, 2]":  # a JSON list is not a snapshot of this run: ignored like another run's
         assert len(caplog.records) == 1 and "cannot resume from" in caplog.text and str(snapshot) in caplog.text
 
 
 def test_the_world_record_keeps_logarithmically_many_chunks_and_resumes_from_them(tmp_path):
-    from qrts_swarm.nodes import world as world_node
+    from qrts_swarm.nodes import world_record
     world, _ = _world_state()
     every, ticks = 50, 3000
-    record = world_node._Record(ticks)
+    record = world_record.Record(ticks)
     for i in range(3):
         record.join(f"a{i}", i, 0)
     rng = np.random.default_rng(2)
@@ -168,18 +168,18 @@ def test_the_world_record_keeps_logarithmically_many_chunks_and_resumes_from_the
         record.reward(tick, 0, float(rng.normal()))
         record.observe(tick, np.arange(3), rng.random(3) < 0.5, rng.random(3) < 0.1, rng.normal(size=(3, 3)))
         if (tick + 1) % every == 0:
-            world_node._save_snapshot(tmp_path, "run1", record, max(0, tick + 1 - every), tick + 1, 0, tick + 1,
+            world_record.save_snapshot(tmp_path, "run1", record, max(0, tick + 1 - every), tick + 1, 0, tick + 1,
                                       _robots(world, np.random.default_rng(1), {"a0": 0, "a1": 1, "a2": 2},
                                               ["a0", "a1", "a2"], np.array([2, 0, 1])))
-            counts.append(len(world_node._chunks(world_node.snapshot_dir(tmp_path))))
+            counts.append(len(world_record.chunk_files(world_record.snapshot_dir(tmp_path))))
     assert max(counts) <= int(np.log2(ticks // every)) + 1 and counts[-1] == bin(ticks // every).count("1")
-    fresh = world_node._Record(ticks)
-    assert world_node._load_snapshot(tmp_path, "run1", fresh)["tick"] == ticks
+    fresh = world_record.Record(ticks)
+    assert world_record.load_snapshot(tmp_path, "run1", fresh)["tick"] == ticks
     for name in ("rewards", "inside", "avoiding", "present", "poses"):
         np.testing.assert_array_equal(getattr(fresh, name), getattr(record, name)[:ticks] if name != "poses"
                                       else record.poses, err_msg=name)
-    world_node._merge_chunks(world_node.snapshot_dir(tmp_path), record, ticks)
-    assert len(world_node._chunks(world_node.snapshot_dir(tmp_path))) == 1
-    merged = world_node._Record(ticks)
-    world_node._load_snapshot(tmp_path, "run1", merged)
+    world_record.merge_chunks(world_record.snapshot_dir(tmp_path), record, ticks)
+    assert len(world_record.chunk_files(world_record.snapshot_dir(tmp_path))) == 1
+    merged = world_record.Record(ticks)
+    world_record.load_snapshot(tmp_path, "run1", merged)
     np.testing.assert_array_equal(merged.rewards, fresh.rewards)

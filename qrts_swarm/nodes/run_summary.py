@@ -19,7 +19,7 @@ from qrts_swarm.engine.run import summarize, write_results
 from qrts_swarm.engine.train import TrainResult
 from qrts_swarm.nodes.agent import checkpoint_path
 from qrts_swarm.nodes.run_config import agent_index
-from qrts_swarm.nodes.world import load_record
+from qrts_swarm.nodes.world_record import load_record
 
 
 def collect_tables(bus: Bus, cfg: Config) -> dict[str, Any]:

@@ -12,13 +12,11 @@ Snapshots: every --snapshot-every ticks the world writes <out>/world/record-<fro
 rows since the last snapshot; equal neighbours are merged, so a run keeps a bounded number of them, and
 one when it ends) and then, atomically, <out>/world/snapshot.json (tick, episode, poses,
 rng state, robots, members, counters). A world started on a run directory holding a snapshot of the
-same run resumes from it: poses and tick of the snapshot, record rows up to it.
+same run resumes from it: poses and tick of the snapshot, record rows up to it (nodes/world_record.py).
 """
 
 from __future__ import annotations
 
-import io
-import json
 import logging
 import threading
 import time
@@ -29,29 +27,23 @@ import numpy as np
 from qrts_swarm.bus import Bus, Inbox, Membership, SessionOptions, keys
 from qrts_swarm.bus.codec import MAX_AGENTS, MAX_PAYLOAD_BYTES, Rejected
 from qrts_swarm.core.config import Config
-from qrts_swarm.core.dynamics import Violations
 from qrts_swarm.core.links import in_range
-from qrts_swarm.core.qrts import MEMBER_CAPACITY
 from qrts_swarm.core.state import STRAIGHT
 from qrts_swarm.core.streams import world_rng
 from qrts_swarm.core.world import World
-from qrts_swarm.engine import rundir
-from qrts_swarm.engine.run import POSE_EVERY
 from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S, Lockstep
 from qrts_swarm.nodes.run_config import CONFIG_REQUEST, agent_index, config_as_data, run_q_bound
 from qrts_swarm.nodes.runtime import NodeRuntime
 from qrts_swarm.nodes.sharing import STALE_GRACE_S, carries_rows
+from qrts_swarm.nodes.world_record import Record, chunk_files, load_snapshot, merge_chunks, save_snapshot, \
+    snapshot_dir
 
 log = logging.getLogger("qrts_swarm.nodes.world")
 REALTIME_HZ = 30.0
 SETTLE_S = 0.3  # declarations travel in ms; this margin makes "token seen" imply "subscribers known"
 START_TIMEOUT_S = 60.0
 SNAPSHOT_EVERY = 500
-SNAPSHOT_SCHEMA = "qrts-swarm/world-snapshot/2"
-SNAPSHOT_FILE = "snapshot.json"
-TICK_ARRAYS = ("rewards", "inside", "avoiding", "present")  # the record's per-tick, per-robot arrays
 CARRY_BUDGET = MAX_PAYLOAD_BYTES // 2  # bytes of row messages one tick carries at most (the rest: the next)
-MAX_CHUNK_TICKS = 65_536  # no merge beyond: a merge is a pause of the loop, so it stays a few MB
 
 
 def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
@@ -74,15 +66,15 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
     bus.declare_token()
     tick_key = keys.tick(run_id)
     bus.publisher(tick_key)
-    record = _Record(cfg.episodes * cfg.iterations)
+    record = Record(cfg.episodes * cfg.iterations)
     acts_barrier = Lockstep(acts, membership, node.stop, deadline_s, name="world", keep_ahead=0)  # no act is early
     if carrier is not None:
         carrier.start(membership, node.stop, deadline_s)
     tick = 0
     try:
-        snapshot = _load_snapshot(out, run_id, record) if out is not None else None
+        snapshot = load_snapshot(out, run_id, record) if out is not None else None
         if out is not None and snapshot is None:  # a fresh start: chunks of an unreadable snapshot are not ours
-            for _, stale in _chunks(snapshot_dir(out)):
+            for _, stale in chunk_files(snapshot_dir(out)):
                 stale.unlink()
         if not _wait_to_start(cfg, membership, node, start_timeout_s, resuming=snapshot is not None):
             return 0
@@ -101,7 +93,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             if iteration == 0 or obs is None:  # a new episode, or the snapshot's poses on resuming
                 obs = world.reset(poses=snapshot["poses"] if obs is None and snapshot is not None else None)
             if out is not None and snapshot_every and tick % snapshot_every == 0 and tick > snapshot_from:
-                _save_snapshot(out, run_id, record, snapshot_from, tick, episode, iteration, swarm)
+                save_snapshot(out, run_id, record, snapshot_from, tick, episode, iteration, swarm)
                 snapshot_from = tick
             if (roster_changed.is_set() or swarm.seen_at) and swarm.update(membership, tick, roster_changed):
                 obs = world.observe()  # a robot was added
@@ -122,7 +114,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
         record.finish(tick)
         if out is not None:
             record.write(out, tick, world, time.monotonic() - clock_start)
-            _merge_chunks(snapshot_dir(out), record, snapshot_from)
+            merge_chunks(snapshot_dir(out), record, snapshot_from)
         node.publish_metrics(tick, done=1, mcr=record.recent_mcr())
         log.info("world: %d ticks, %d late, %d deadline misses", tick, record.late_ticks, record.deadline_misses)
     finally:
@@ -153,7 +145,7 @@ class _Robots:
     """The world's robots and who drives them: agent id -> robot, the members of the next tick (in robot
     order), every robot's last command, and tokens seen but not yet admitted."""
 
-    def __init__(self, cfg: Config, membership: Membership, record: "_Record", snapshot: dict | None, bus: Bus):
+    def __init__(self, cfg: Config, membership: Membership, record: Record, snapshot: dict | None, bus: Bus):
         self.record, self.bus = record, bus
         self.join_rng = np.random.default_rng([cfg.seed, 7])  # poses of late robots; leaves the world's stream alone
         self.seen_at: dict[str, float] = {}
@@ -223,91 +215,6 @@ class _Robots:
         if cfg.aggregation in ("p2p", "relay") and cfg.links.comm_range > 0:
             fields["in_range"] = in_range(fields["poses"], cfg.links.comm_range)  # the in-process engine's rule
         return fields, idx
-
-
-def snapshot_dir(out: Path) -> Path:
-    return out / "world"
-
-
-def _save_snapshot(out, run_id, record, since, tick, episode, iteration, swarm: _Robots) -> None:
-    """The record rows [since, tick) as a chunk, then the state (atomically, naming the chunks it needs)."""
-    folder = snapshot_dir(out)
-    _write_chunk(folder / f"record-{since}.npz", record.chunk(since, tick))
-    state = {"schema": SNAPSHOT_SCHEMA, "run_id": run_id, "tick": tick, "episode": episode, "iteration": iteration,
-             "poses": swarm.world.poses.tolist(), "rng": swarm.world.rng.bit_generator.state,
-             "join_rng": swarm.join_rng.bit_generator.state, "violations": swarm.world.violations.to_dict(),
-             "avoiding_ticks": swarm.world.avoiding_ticks.tolist(), "robots": dict(swarm.robots),
-             "lockstep": list(swarm.members), "last_actions": swarm.last_actions.tolist(), "members": [dict(m) for m in record.members],
-             "robot_ids": sorted(record.robot_ids.items()), "late": [record.late_ticks, record.late_acts,
-                                                                     record.deadline_misses]}
-    # JSON, not pickle: loading a run directory must never run code from it (floats round-trip exactly)
-    rundir.atomic_write_bytes(folder / SNAPSHOT_FILE, json.dumps(state).encode())
-    _compact(folder, record, tick)  # after the state: a merged chunk never reaches past the snapshot on disk
-
-
-def _write_chunk(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    rundir.atomic_write_bytes(path, buf.getvalue())
-
-
-def _chunks(folder: Path) -> list[tuple[int, Path]]:
-    """(first tick, path) of every record chunk, in tick order."""
-    return sorted((int(p.stem.split("-")[1]), p) for p in folder.glob("record-*.npz"))
-
-
-def _merge_chunks(folder: Path, record: "_Record", tick: int) -> None:
-    """At the end of the run: every chunk before the last snapshot as one file (the snapshot still resumes)."""
-    chunks = _chunks(folder)
-    if len(chunks) > 1:
-        _write_chunk(chunks[0][1], record.chunk(chunks[0][0], tick))
-        for _, path in chunks[1:]:
-            path.unlink()
-
-
-def _compact(folder: Path, record: "_Record", tick: int) -> None:
-    """Merge the two newest chunks while they cover equally many ticks (a binary counter) and the merged one
-    stays within MAX_CHUNK_TICKS, so a run of T ticks keeps at most T / MAX_CHUNK_TICKS + log2 of that many
-    snapshots + 1 chunks (a 1M-tick run with the default 500: 23). The merged file replaces the older one atomically,
-    then the newer is removed: a crash between the two leaves overlapping chunks of equal rows."""
-    chunks = _chunks(folder)
-    while len(chunks) >= 2:
-        (older, older_path), (newer, newer_path) = chunks[-2], chunks[-1]
-        if newer - older != tick - newer or tick - older > MAX_CHUNK_TICKS:
-            return
-        _write_chunk(older_path, record.chunk(older, tick))
-        newer_path.unlink()
-        chunks = chunks[:-1]
-
-
-def _load_snapshot(out: Path, run_id: str, record: "_Record") -> dict | None:
-    """This run's snapshot (and its record rows put back into `record`), or None (logged if unreadable)."""
-    path = snapshot_dir(out) / SNAPSHOT_FILE
-    try:
-        state = json.loads(path.read_bytes())
-        if not isinstance(state, dict) or state.get("schema") != SNAPSHOT_SCHEMA or state.get("run_id") != run_id:
-            return None
-        n_robots = len(state["robots"])
-        state["poses"] = np.array(state["poses"], dtype=float).reshape(3, n_robots)
-        state["avoiding_ticks"] = np.array(state["avoiding_ticks"], dtype=np.int64).reshape(n_robots)
-        state["last_actions"] = np.array(state["last_actions"], dtype=np.int64).reshape(n_robots)
-        state["violations"] = Violations(**state["violations"])
-        for name in ("rng", "join_rng"):  # a malformed state fails here, not mid-resume
-            world_rng(0).bit_generator.state = state[name]
-        for since, chunk in _chunks(snapshot_dir(out)):
-            if since >= state["tick"]:
-                continue
-            with np.load(chunk, allow_pickle=False) as data:
-                record.put_chunk(since, data, state["tick"])
-        members, robot_ids = list(state["members"]), {int(robot): str(agent) for robot, agent in state["robot_ids"]}
-        late_ticks, late_acts, deadline_misses = (int(v) for v in state["late"])
-    except (OSError, ValueError, KeyError, TypeError, EOFError) as exc:
-        if not isinstance(exc, FileNotFoundError):
-            log.warning("world: cannot resume from %s (%s); starting the run from tick 0", path, exc)
-        return None
-    record.members, record.robot_ids = members, robot_ids
-    record.late_ticks, record.late_acts, record.deadline_misses = late_ticks, late_acts, deadline_misses
-    return state
 
 
 def _wait_to_start(cfg: Config, membership: Membership, node: NodeRuntime, timeout: float,
@@ -397,101 +304,3 @@ class _RowCarrier:
             self.dropped += 1
         self.payloads = rest
         return taken
-
-
-class _Record:
-    """Per-tick, per-robot figures (rewards from the agents' acts) and who was a member when."""
-
-    def __init__(self, ticks: int):
-        self.ticks = ticks
-        self.rewards = np.full((ticks, MEMBER_CAPACITY), np.nan)
-        self.inside = np.zeros((ticks, MEMBER_CAPACITY), dtype=bool)
-        self.avoiding = np.zeros((ticks, MEMBER_CAPACITY), dtype=bool)
-        self.present = np.zeros((ticks, MEMBER_CAPACITY), dtype=bool)
-        # every robot's pose every POSE_EVERY-th tick, float32, as the in-process engine samples them
-        self.poses = np.full((-(-ticks // POSE_EVERY), 3, MEMBER_CAPACITY), np.nan, dtype=np.float32)
-        self.robot_ids: dict[int, str] = {}
-        self.members: list[dict] = []
-        self.late_ticks = self.late_acts = self.deadline_misses = 0
-        self._recent: list[float] = []
-
-    def _fit(self, robot: int) -> None:
-        while robot >= self.rewards.shape[1]:
-            grow = self.rewards.shape[1]
-            self.rewards = np.hstack((self.rewards, np.full((self.ticks, grow), np.nan)))
-            for name in ("inside", "avoiding", "present"):
-                setattr(self, name, np.hstack((getattr(self, name), np.zeros((self.ticks, grow), dtype=bool))))
-            self.poses = np.concatenate((self.poses, np.full_like(self.poses[:, :, :grow], np.nan)), axis=2)
-
-    def chunk(self, since: int, until: int) -> dict[str, np.ndarray]:
-        """The rows of ticks [since, until): per-tick arrays, and the pose samples taken in those ticks."""
-        first, last = -(-since // POSE_EVERY), -(-until // POSE_EVERY)
-        return {**{name: getattr(self, name)[since:until] for name in TICK_ARRAYS}, "poses": self.poses[first:last]}
-
-    def put_chunk(self, since: int, data, until: int) -> None:
-        """Rows of a chunk written by chunk(since, ...) back in place (resume), none at or after `until` (the
-        snapshot's tick); a chunk of version 0.2.0 has no poses."""
-        width = data["rewards"].shape[1]
-        self._fit(width - 1)
-        rows = min(data["rewards"].shape[0], until - since)
-        for name in TICK_ARRAYS:
-            getattr(self, name)[since:since + rows, :width] = data[name][:rows]
-        if "poses" in data:
-            first, last = -(-since // POSE_EVERY), -(-(since + rows) // POSE_EVERY)
-            self.poses[first:last, :, :width] = data["poses"][:last - first]
-
-    def join(self, agent: str, robot: int, tick: int) -> None:
-        self._fit(robot)
-        self.robot_ids[robot] = agent
-        self.members.append({"id": agent, "robot": robot, "joined_tick": tick, "left_tick": None})
-
-    def leave(self, agent: str, tick: int) -> None:
-        for member in self.members:
-            if member["id"] == agent and member["left_tick"] is None:
-                member["left_tick"], member["left"] = tick, "token gone"
-
-    def finish(self, tick: int) -> None:
-        for member in self.members:
-            if member["left_tick"] is None:
-                member["left_tick"], member["left"] = tick, "end"
-
-    def reward(self, tick: int, robot: int, value: float | None) -> None:
-        if value is not None:
-            self.rewards[tick, robot] = value
-            self._recent.append(value)
-
-    def observe(self, tick: int, idx: np.ndarray, inside: np.ndarray, nearby: np.ndarray, poses: np.ndarray) -> None:
-        """The members' (idx) flags of this tick; poses (3, N) of every robot, kept every POSE_EVERY-th tick."""
-        self.present[tick, idx] = True
-        self.inside[tick, idx] = inside
-        self.avoiding[tick, idx] = nearby
-        if tick % POSE_EVERY == 0:
-            self._fit(poses.shape[1] - 1)
-            self.poses[tick // POSE_EVERY, :, :poses.shape[1]] = poses
-
-    def recent_mcr(self) -> float | None:
-        value = float(np.mean(self._recent)) if self._recent else None
-        self._recent.clear()
-        return value
-
-    def write(self, out: Path, ticks: int, world: World, wall_s: float) -> None:
-        n = len(self.robot_ids)
-        buf = io.BytesIO()
-        np.savez(buf, **{name: array[..., :n] for name, array in self.chunk(0, ticks).items()},
-                 pose_every=np.int64(POSE_EVERY))
-        rundir.atomic_write_bytes(out / "world.npz", buf.getvalue())
-        rundir.write_json(out / "world.json", {
-            "ticks": ticks, "wall_s": round(wall_s, 3), "robot_ids": [self.robot_ids[i] for i in range(n)],
-            "members": self.members, "violations": world.violations.to_dict(),
-            "certificate": world.avoidance.stats.to_dict(), "late_ticks": self.late_ticks,
-            "late_acts": self.late_acts, "deadline_misses": self.deadline_misses})
-
-
-def load_record(out: Path) -> tuple[dict, dict[str, np.ndarray]] | None:
-    """(world.json, world.npz arrays) of a run directory, or None if the world wrote none."""
-    try:
-        meta = json.loads((out / "world.json").read_text())
-        with np.load(out / "world.npz") as data:
-            return meta, {k: np.array(data[k]) for k in data.files}
-    except (OSError, ValueError):
-        return None
