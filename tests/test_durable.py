@@ -103,7 +103,7 @@ def _world_state(n_robots: int = 3):
     world = World(Config(agents=n_robots), n_robots, world_rng(4))
     world.reset()
     world.step(np.array([0, 1, 2][:n_robots]))
-    record = Record(100)
+    record = Record()
     for i in range(n_robots):
         record.join(f"a{i}", i, 0)
     record.late_ticks, record.late_acts, record.deadline_misses = 2, 3, 1
@@ -126,7 +126,7 @@ def test_world_snapshot_round_trips_exactly_as_json(tmp_path):
     world_record.save_snapshot(tmp_path, "run1", record, 0, 40, 0, 40,
                               _robots(world, join_rng, robots, ["a0", "a1", "a2"], np.array([2, 0, 1])))
     assert not list(tmp_path.rglob("*.pkl"))
-    fresh = world_record.Record(100)
+    fresh = world_record.Record()
     state = world_record.load_snapshot(tmp_path, "run1", fresh)
     assert np.array_equal(state["poses"], world.poses) and state["poses"].dtype == np.float64
     assert state["rng"] == world.rng.bit_generator.state and state["join_rng"] == join_rng.bit_generator.state
@@ -134,7 +134,7 @@ def test_world_snapshot_round_trips_exactly_as_json(tmp_path):
     assert state["last_actions"].tolist() == [2, 0, 1] and state["robots"] == robots and state["tick"] == 40
     assert fresh.members == record.members and fresh.robot_ids == record.robot_ids
     assert (fresh.late_ticks, fresh.late_acts, fresh.deadline_misses) == (2, 3, 1)
-    assert world_record.load_snapshot(tmp_path, "another-run", world_record.Record(100)) is None
+    assert world_record.load_snapshot(tmp_path, "another-run", world_record.Record()) is None
 
 
 @pytest.mark.parametrize("content", [b"\x80\x04pickled", "wrong-typed poses", b'{"schema": "qrts-swarm/world-snapshot/2"',
@@ -150,7 +150,7 @@ def test_a_corrupt_world_snapshot_is_one_warning_and_a_fresh_start(tmp_path, cap
     damaged = good.replace(b'"poses": [[', b'"poses": [["x", ') if content == "wrong-typed poses" else content
     snapshot.write_bytes(damaged)
     with caplog.at_level(logging.WARNING):
-        assert world_record.load_snapshot(tmp_path, "run1", world_record.Record(100)) is None
+        assert world_record.load_snapshot(tmp_path, "run1", world_record.Record()) is None
     if content != b"[1, 2]":  # a JSON list is not a snapshot of this run: ignored like another run's
         assert len(caplog.records) == 1 and "cannot resume from" in caplog.text and str(snapshot) in caplog.text
 
@@ -159,7 +159,7 @@ def test_the_world_record_keeps_logarithmically_many_chunks_and_resumes_from_the
     from qrts_swarm.nodes import world_record
     world, _ = _world_state()
     every, ticks = 50, 3000
-    record = world_record.Record(ticks)
+    record = world_record.Record()
     for i in range(3):
         record.join(f"a{i}", i, 0)
     rng = np.random.default_rng(2)
@@ -173,13 +173,70 @@ def test_the_world_record_keeps_logarithmically_many_chunks_and_resumes_from_the
                                               ["a0", "a1", "a2"], np.array([2, 0, 1])))
             counts.append(len(world_record.chunk_files(world_record.snapshot_dir(tmp_path))))
     assert max(counts) <= int(np.log2(ticks // every)) + 1 and counts[-1] == bin(ticks // every).count("1")
-    fresh = world_record.Record(ticks)
+    fresh = world_record.Record()
     assert world_record.load_snapshot(tmp_path, "run1", fresh)["tick"] == ticks
-    for name in ("rewards", "inside", "avoiding", "present", "poses"):
-        np.testing.assert_array_equal(getattr(fresh, name), getattr(record, name)[:ticks] if name != "poses"
-                                      else record.poses, err_msg=name)
+    for name, array in record.chunk(0, ticks).items():
+        np.testing.assert_array_equal(fresh.chunk(0, ticks)[name], array, err_msg=name)
     world_record.merge_chunks(world_record.snapshot_dir(tmp_path), record, ticks)
     assert len(world_record.chunk_files(world_record.snapshot_dir(tmp_path))) == 1
-    merged = world_record.Record(ticks)
+    merged = world_record.Record()
     world_record.load_snapshot(tmp_path, "run1", merged)
-    np.testing.assert_array_equal(merged.rewards, fresh.rewards)
+    np.testing.assert_array_equal(merged.chunk(0, ticks)["rewards"], fresh.chunk(0, ticks)["rewards"])
+
+
+def test_a_record_of_40_robots_joining_over_time_round_trips_through_write_load_and_a_resume(tmp_path):
+    """No fixed capacity and no run-long preallocation: 40 robots join, one every 200 ticks, over 9,100 ticks
+    (three blocks of rows, 8 -> 64 columns); world.npz / world.json and a resume from the snapshot chunks hold
+    exactly what was recorded, and rows never written read NaN / False."""
+    from qrts_swarm.core.config import Config
+    from qrts_swarm.core.streams import world_rng
+    from qrts_swarm.core.world import World
+    from qrts_swarm.engine.run import POSE_EVERY
+    from qrts_swarm.nodes import world_record
+    robots, ticks, every = 40, 9100, 500
+    world = World(Config(agents=robots), robots, world_rng(4))
+    world.reset()
+    record = world_record.Record()
+    expected = {"rewards": np.full((ticks, robots), np.nan), "inside": np.zeros((ticks, robots), dtype=bool),
+                "avoiding": np.zeros((ticks, robots), dtype=bool), "present": np.zeros((ticks, robots), dtype=bool),
+                "poses": np.full((-(-ticks // POSE_EVERY), 3, robots), np.nan, dtype=np.float32)}
+    rng = np.random.default_rng(8)
+    joined, since = 0, 0
+    state = _robots(world, np.random.default_rng(1), {f"a{i}": i for i in range(robots)},
+                    [f"a{i}" for i in range(robots)], np.zeros(robots, dtype=np.int64))
+    for tick in range(ticks):
+        if joined < robots and tick == 200 * joined:
+            record.join(f"a{joined}", joined, tick)
+            joined += 1
+        idx = np.arange(joined)
+        rewards, acted = rng.normal(size=joined), rng.random(joined) < 0.9  # a missing act leaves NaN
+        for robot in idx[acted]:
+            record.reward(tick, int(robot), float(rewards[robot]))
+        inside, nearby, poses = rng.random(joined) < 0.5, rng.random(joined) < 0.1, rng.normal(size=(3, joined))
+        record.observe(tick, idx, inside, nearby, poses)
+        expected["rewards"][tick, idx[acted]] = rewards[acted]
+        expected["inside"][tick, idx], expected["avoiding"][tick, idx], expected["present"][tick, idx] = inside, nearby, True
+        if tick % POSE_EVERY == 0:
+            expected["poses"][tick // POSE_EVERY, :, :joined] = poses
+        if (tick + 1) % every == 0:
+            world_record.save_snapshot(tmp_path, "run1", record, since, tick + 1, 0, tick + 1, state)
+            since = tick + 1
+    assert len(record._blocks) == -(-ticks // world_record.BLOCK_TICKS)  # rows of the ticks run, not of a planned run
+    record.finish(ticks)
+    record.write(tmp_path, ticks, world, 1.0)
+    meta, arrays = world_record.load_record(tmp_path)
+    assert meta["ticks"] == ticks and meta["robot_ids"] == [f"a{i}" for i in range(robots)]
+    assert [(m["joined_tick"], m["left_tick"]) for m in meta["members"]] == [(200 * i, ticks) for i in range(robots)]
+    for name, array in expected.items():
+        np.testing.assert_array_equal(arrays[name], array, err_msg=name)
+    fresh = world_record.Record()
+    snapshot_tick = world_record.load_snapshot(tmp_path, "run1", fresh)["tick"]
+    assert snapshot_tick == ticks // every * every and fresh.width == 64
+    resumed = fresh.chunk(0, snapshot_tick)
+    for name, array in expected.items():
+        kept = array[:-(-snapshot_tick // POSE_EVERY)] if name == "poses" else array[:snapshot_tick]
+        np.testing.assert_array_equal(resumed[name][..., :robots], kept, err_msg=name)
+        blank = resumed[name][..., robots:]
+        assert (np.isnan(blank).all() if blank.dtype.kind == "f" else not blank.any()), name
+    assert [(m["id"], m["joined_tick"], m["left_tick"]) for m in fresh.members] == [(f"a{i}", 200 * i, None)
+                                                                                   for i in range(robots)]

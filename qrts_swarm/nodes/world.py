@@ -66,7 +66,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
     bus.declare_token()
     tick_key = keys.tick(run_id)
     bus.publisher(tick_key)
-    record = Record(cfg.episodes * cfg.iterations)
+    record = Record()
     acts_barrier = Lockstep(acts, membership, node.stop, deadline_s, name="world", keep_ahead=0)  # no act is early
     if carrier is not None:
         carrier.start(membership, node.stop, deadline_s)

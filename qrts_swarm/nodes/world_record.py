@@ -24,6 +24,28 @@ SNAPSHOT_SCHEMA = "qrts-swarm/world-snapshot/2"
 SNAPSHOT_FILE = "snapshot.json"
 TICK_ARRAYS = ("rewards", "inside", "avoiding", "present")  # the record's per-tick, per-robot arrays
 MAX_CHUNK_TICKS = 65_536  # no merge beyond: a merge is a pause of the loop, so it stays a few MB
+BLOCK_TICKS = 400 * POSE_EVERY  # the record grows by blocks of this many ticks (whole pose samples), never the run
+RECORD_ARRAYS = TICK_ARRAYS + ("poses",)  # poses: every robot's pose every POSE_EVERY-th tick, float32, as in process
+_FILL = {"rewards": (np.float64, np.nan), "inside": (bool, False), "avoiding": (bool, False), "present": (bool, False),
+         "poses": (np.float32, np.nan)}  # dtype and value of a row never written
+
+
+def _per_block(name: str) -> int:
+    return BLOCK_TICKS // POSE_EVERY if name == "poses" else BLOCK_TICKS
+
+
+def _blank(name: str, rows: int, width: int) -> np.ndarray:
+    dtype, fill = _FILL[name]
+    return np.full((rows, 3, width) if name == "poses" else (rows, width), fill, dtype=dtype)
+
+
+def _widen(name: str, array: np.ndarray, width: int) -> np.ndarray:
+    """`array` with robot columns up to `width`, the new ones blank (itself if wide enough)."""
+    if array.shape[-1] >= width:
+        return array
+    wide = _blank(name, len(array), width)
+    wide[..., :array.shape[-1]] = array
+    return wide
 
 
 def snapshot_dir(out: Path) -> Path:
@@ -114,45 +136,61 @@ def load_snapshot(out: Path, run_id: str, record: Record) -> dict | None:
 
 
 class Record:
-    """Per-tick, per-robot figures (rewards from the agents' acts) and who was a member when."""
+    """Per-tick, per-robot figures (rewards from the agents' acts) and who was a member when. It holds the ticks
+    written so far, in blocks of BLOCK_TICKS, and any number of robots (columns double from MEMBER_CAPACITY), so
+    memory follows the ticks run x the robots seen; rows never written read as NaN / False, as before."""
 
-    def __init__(self, ticks: int):
-        self.ticks = ticks
-        self.rewards = np.full((ticks, MEMBER_CAPACITY), np.nan)
-        self.inside = np.zeros((ticks, MEMBER_CAPACITY), dtype=bool)
-        self.avoiding = np.zeros((ticks, MEMBER_CAPACITY), dtype=bool)
-        self.present = np.zeros((ticks, MEMBER_CAPACITY), dtype=bool)
-        # every robot's pose every POSE_EVERY-th tick, float32, as the in-process engine samples them
-        self.poses = np.full((-(-ticks // POSE_EVERY), 3, MEMBER_CAPACITY), np.nan, dtype=np.float32)
+    def __init__(self):
+        self.width = MEMBER_CAPACITY  # robot columns of every row handed out; doubles when a robot needs more
+        self._blocks: list[dict[str, np.ndarray]] = []  # BLOCK_TICKS ticks of rows each, made when first written
         self.robot_ids: dict[int, str] = {}
         self.members: list[dict] = []
         self.late_ticks = self.late_acts = self.deadline_misses = 0
         self._recent: list[float] = []
 
     def _fit(self, robot: int) -> None:
-        while robot >= self.rewards.shape[1]:
-            grow = self.rewards.shape[1]
-            self.rewards = np.hstack((self.rewards, np.full((self.ticks, grow), np.nan)))
-            for name in ("inside", "avoiding", "present"):
-                setattr(self, name, np.hstack((getattr(self, name), np.zeros((self.ticks, grow), dtype=bool))))
-            self.poses = np.concatenate((self.poses, np.full_like(self.poses[:, :, :grow], np.nan)), axis=2)
+        while robot >= self.width:  # no copy here: a block is widened when next written, padded when read
+            self.width *= 2
+
+    def _block(self, b: int) -> dict[str, np.ndarray]:
+        """Block b, to be written: made if new, widened to the record's width if narrower."""
+        while len(self._blocks) <= b:
+            self._blocks.append({name: _blank(name, _per_block(name), self.width) for name in RECORD_ARRAYS})
+        block = self._blocks[b]
+        if block["rewards"].shape[1] < self.width:
+            block = self._blocks[b] = {name: _widen(name, array, self.width) for name, array in block.items()}
+        return block
+
+    def _span(self, name: str, start: int, stop: int) -> np.ndarray:
+        """Rows [start, stop) of `name` (ticks; pose samples for "poses"), at the record's width."""
+        per = _per_block(name)
+        parts = [_widen(name, self._blocks[b][name][max(start - b * per, 0):stop - b * per], self.width)
+                 if b < len(self._blocks) else _blank(name, min(stop, (b + 1) * per) - max(start, b * per), self.width)
+                 for b in range(start // per, -(-stop // per))]
+        return np.concatenate(parts) if parts else _blank(name, 0, self.width)
+
+    def _put_span(self, name: str, start: int, values: np.ndarray) -> None:
+        """`values` as rows start, start + 1, ... of `name`, in its first values.shape[-1] robot columns."""
+        per, stop = _per_block(name), start + len(values)
+        for b in range(start // per, -(-stop // per)):
+            lo, hi = max(start, b * per), min(stop, (b + 1) * per)
+            self._block(b)[name][lo - b * per:hi - b * per, ..., :values.shape[-1]] = values[lo - start:hi - start]
 
     def chunk(self, since: int, until: int) -> dict[str, np.ndarray]:
         """The rows of ticks [since, until): per-tick arrays, and the pose samples taken in those ticks."""
         first, last = -(-since // POSE_EVERY), -(-until // POSE_EVERY)
-        return {**{name: getattr(self, name)[since:until] for name in TICK_ARRAYS}, "poses": self.poses[first:last]}
+        return {**{name: self._span(name, since, until) for name in TICK_ARRAYS}, "poses": self._span("poses", first, last)}
 
     def put_chunk(self, since: int, data, until: int) -> None:
         """Rows of a chunk written by chunk(since, ...) back in place (resume), none at or after `until` (the
         snapshot's tick); a chunk of version 0.2.0 has no poses."""
-        width = data["rewards"].shape[1]
-        self._fit(width - 1)
+        self._fit(data["rewards"].shape[1] - 1)
         rows = min(data["rewards"].shape[0], until - since)
         for name in TICK_ARRAYS:
-            getattr(self, name)[since:since + rows, :width] = data[name][:rows]
+            self._put_span(name, since, data[name][:rows])
         if "poses" in data:
             first, last = -(-since // POSE_EVERY), -(-(since + rows) // POSE_EVERY)
-            self.poses[first:last, :, :width] = data["poses"][:last - first]
+            self._put_span("poses", first, data["poses"][:last - first])
 
     def join(self, agent: str, robot: int, tick: int) -> None:
         self._fit(robot)
@@ -171,17 +209,19 @@ class Record:
 
     def reward(self, tick: int, robot: int, value: float | None) -> None:
         if value is not None:
-            self.rewards[tick, robot] = value
+            self._block(tick // BLOCK_TICKS)["rewards"][tick % BLOCK_TICKS, robot] = value
             self._recent.append(value)
 
     def observe(self, tick: int, idx: np.ndarray, inside: np.ndarray, nearby: np.ndarray, poses: np.ndarray) -> None:
         """The members' (idx) flags of this tick; poses (3, N) of every robot, kept every POSE_EVERY-th tick."""
-        self.present[tick, idx] = True
-        self.inside[tick, idx] = inside
-        self.avoiding[tick, idx] = nearby
         if tick % POSE_EVERY == 0:
             self._fit(poses.shape[1] - 1)
-            self.poses[tick // POSE_EVERY, :, :poses.shape[1]] = poses
+        block, row = self._block(tick // BLOCK_TICKS), tick % BLOCK_TICKS
+        block["present"][row, idx] = True
+        block["inside"][row, idx] = inside
+        block["avoiding"][row, idx] = nearby
+        if tick % POSE_EVERY == 0:
+            block["poses"][row // POSE_EVERY, :, :poses.shape[1]] = poses
 
     def recent_mcr(self) -> float | None:
         value = float(np.mean(self._recent)) if self._recent else None
