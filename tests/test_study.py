@@ -113,3 +113,19 @@ def test_the_results_page_gives_every_claim_a_verdict(quick_study, tmp_path):
     assert all("**met**" in line or "**not met**" in line for line in verdicts)
     for figure in ("study_readings.png", "study_table2.png"):
         assert (tmp_path / "figures" / figure).read_bytes()[:8] == PNG_MAGIC
+
+
+def test_the_post_hoc_text_order_gives_table_2s_highest_figure_to_one_agent(quick_study, tmp_path):
+    out, results = quick_study
+    page = tmp_path / "results.md"
+    assert CliRunner().invoke(cli, ["experiment", "report", "--results", str(out / "results.json"),
+                                    "--out", str(page)]).exit_code == 0
+    section = page.read_text().split("## Table 2 read in the text's order (post hoc)")[1].split("\n## ")[0]
+    assert "**Post hoc**" in section and "declared verdicts above stand" in section
+    rows = [line.split(" | ") for line in section.splitlines() if line.startswith("| ") and line[2].isdigit()]
+    paper = sorted((v["mean"] for v in results["paper"]["srp_final"].values()), reverse=True)
+    assert [float(r[1].split(" ")[0]) for r in rows] == pytest.approx(paper, abs=0.005)  # 99.63, 98.29, 92.66
+    arm = results["arms"][results["reproduction_arm"]]["srp_final"]
+    for row in rows:
+        met = arm[row[0][2:]]["mean"] >= float(row[1].split(" ")[0])
+        assert ("**met**" in row[3]) == met and ("**not met**" in row[3]) == (not met)

@@ -86,6 +86,7 @@ def render_study(results: dict[str, Any], figures: str, paper_run: dict[str, Any
     lines += _verdicts(results)
     lines += _arm_table(results)
     lines += _starts(results)
+    lines += _text_order(results)
     lines += _sharing(results)
     lines += _design(results)
     if paper_run is not None:
@@ -207,6 +208,34 @@ def _starts(results) -> list[str]:
     rows += ["", "The paper's ± (1.83 / 1.12 / 0.49) reads as a std over episodes of one trained swarm; compare it "
              "with the episode std in brackets.", ""]
     return rows
+
+
+def _text_order(results) -> list[str]:
+    """Post hoc (issue 23): Table 2's figures put in the order its text describes (§3.4: the success rate falls as
+    agents are added, since more robots need more collision avoidance), verdicts by the same rule as above."""
+    paper = results["paper"]["srp_final"]
+    ns = sorted(paper, key=int)
+    by_value = sorted((paper[n] for n in ns), key=lambda ref: -ref["mean"])  # highest first: 1 agent does best
+    reoriented = dict(zip(ns, by_value))
+    arm = results["arms"][results["reproduction_arm"]]
+    rows = ["## Table 2 read in the text's order (post hoc)", "",
+            "**Post hoc**: this orientation is a reading of the paper's inconsistency, not a protocol declared before "
+            "the data; the declared verdicts above stand. §3.4 says the success rate *decreases* as agents are added "
+            "(more robots need more collision avoidance), while Table 2 *rises* (" +
+            " / ".join(f"{paper[n]['mean']:.2f}" for n in ns) + f" % for {' / '.join(ns)} agents). Here the table's "
+            "figures are given to the agent counts in the text's order (" +
+            " / ".join(f"{reoriented[n]['mean']:.2f}" for n in ns) + " %), and the reproduction arm "
+            f"`{results['reproduction_arm']}` is held to them by the declared rule (our mean over seeds at least the "
+            "paper's figure).", "",
+            "| agents | Table 2, text's order | from random poses in the arena | verdict | from poses inside the track | "
+            "verdict |", "|---|---|---|---|---|---|"]
+    for n in ns:
+        ref, a = reoriented[n], arm["srp_final"][n]
+        t = arm.get("srp_final_track", {}).get(n)
+        track = ("—", "not run") if t is None else (f"{t['mean']:.2f} ± {t['std']:.2f} %", _short(t["mean"], ref["mean"]))
+        rows.append(f"| {n} | {ref['mean']:.2f} ± {ref['std']:.2f} % | {a['mean']:.2f} ± {a['std']:.2f} % | "
+                    f"{_short(a['mean'], ref['mean'])} | {track[0]} | {track[1]} |")
+    return rows + [""]
 
 
 def _sharing(results) -> list[str]:
