@@ -32,7 +32,8 @@ def shadow_of(swarm, agent: str) -> np.ndarray:
 
 
 def test_kill_9_of_an_agent_others_learn_on_its_rows_stay_and_it_is_gone_within_1_s(swarm_factory):
-    swarm = swarm_factory("--agents", "3", "--episodes", "1", "--iterations", "2000", "--seed", "3")
+    # long enough to outlast the checks below on a fast machine (at 700 ticks/s 2000 ticks ended before them)
+    swarm = swarm_factory("--agents", "3", "--episodes", "1", "--iterations", "8000", "--seed", "3")
     published_by_a1 = shadow_of(swarm, "a1")
     swarm.wait_tick(300)
     killed_at = time.monotonic()
@@ -46,7 +47,7 @@ def test_kill_9_of_an_agent_others_learn_on_its_rows_stay_and_it_is_gone_within_
     wait_until(lambda: swarm.member("a0").get("rows_filled", 0) > rows_then, 20, "a0 filling new rows")  # ... and learning
     assert not swarm.member("a1")["alive"]
     summary = swarm.finish()
-    assert summary["completed"] and summary["iterations"] == 2000
+    assert summary["completed"] and summary["iterations"] == 8000
     _, meta, member_tables = rundir.load_tables(swarm.out / "coordinator.npz")
     held = member_tables[meta["members"].index("a1")]
     assert np.abs(published_by_a1).max() > 0
