@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import time as clock
 from pathlib import Path
 
 import numpy as np
@@ -116,3 +117,106 @@ def test_a_crashed_world_resumes_from_its_snapshot_or_ends_the_run_with_exit_1(t
         last = done.stderr.strip().splitlines()[-1]
         assert last.startswith("qrts-swarm: error: world (world) crashed") and str(out / "logs" / "world.log") in last
         assert len(summary["crashes"]) == MAX_CRASHES + 1 and summary["status"] == "failed"
+
+
+class ChildrenOf:
+    """nodes/children.Children's interface over real short-lived processes (`python -c CODE`), for the policy."""
+
+    def __init__(self, tmp_path: Path, codes: dict[str, str]):
+        self.codes, self.procs, self.logs = codes, {}, tmp_path
+        self.started: list[str] = []
+
+    def start(self, name: str, _args: list[str]) -> subprocess.Popen:
+        self.started.append(name)
+        self.procs[name] = subprocess.Popen([sys.executable, "-c", self.codes[name]])
+        return self.procs[name]
+
+    def running(self, name: str) -> bool:
+        return name in self.procs and self.procs[name].poll() is None
+
+
+def supervised(tmp_path, codes: dict[str, str]):
+    from qrts_swarm.nodes.supervisor import Supervisor
+
+    children = ChildrenOf(tmp_path, codes)
+    supervisor = Supervisor(children, {role: (lambda name: []) for role in ("agent", "world", "coordinator", "router")})
+    for name in codes:
+        supervisor.start(name)
+    return supervisor, children
+
+
+def settle(supervisor, tick: int = 5, rounds: int = 40) -> None:
+    for proc in supervisor.children.procs.values():
+        proc.wait(timeout=20) if proc.args[-1] != SLEEP else None
+    for _ in range(rounds):
+        supervisor.watch(tick)
+
+
+SLEEP = "import time; time.sleep(30)"
+
+
+def test_the_policy_restarts_crashes_not_exits_ordered_or_by_churn(tmp_path):
+    codes = {"world": SLEEP, "a0": "raise SystemExit(3)", "a1": "import os; os.kill(os.getpid(), 11)",
+             "a2": "import os; os.kill(os.getpid(), 9)", "a3": "import time; time.sleep(0.2)",
+             "coordinator": "raise SystemExit(0)"}
+    supervisor, children = supervised(tmp_path, codes)
+    try:
+        supervisor.ordered[children.procs["a3"].pid] = "kill"
+        settle(supervisor, rounds=1)
+        # a0 (exit 3) and a1 (SIGSEGV) crashed; a2 (SIGKILL from outside) left; a3 ordered; coordinator finished
+        assert sorted(c["id"] for c in supervisor.crashes) == ["a0", "a1"]
+        assert children.started.count("a0") == 2 and children.started.count("a1") == 2
+        assert {c["id"]: c["exit_code"] for c in supervisor.crashes} == {"a0": 3, "a1": -11}
+        assert supervisor.crashes[1]["cause"].startswith("killed by SIGSEGV")
+        for _ in range(MAX_CRASHES):  # a0 goes on crashing: the 4th crash gives up
+            settle(supervisor, rounds=1)
+        assert supervisor.failure is not None and supervisor.failure.startswith("a0 (agent) crashed 4 times")
+        assert supervisor.report()["status"] == "failed"
+    finally:
+        for proc in children.procs.values():
+            proc.kill()
+
+
+def test_the_run_fails_when_no_agent_is_left_a_killed_world_never_returns_or_nothing_ticks(tmp_path, monkeypatch):
+    from qrts_swarm.nodes import supervisor as policy
+
+    monkeypatch.setattr(policy, "NO_AGENT_GRACE_S", 0.2)
+    supervisor, children = supervised(tmp_path, {"world": SLEEP, "a0": "import os; os.kill(os.getpid(), 9)"})
+    try:
+        settle(supervisor)
+        clock.sleep(0.3)
+        supervisor.watch(5)
+        assert supervisor.failure.startswith("no agent is left since tick 5")
+    finally:
+        children.procs["world"].kill()
+
+    monkeypatch.setattr(policy, "GONE_S", 0.2)
+    supervisor, children = supervised(tmp_path, {"world": "import os; os.kill(os.getpid(), 9)", "a0": SLEEP})
+    try:
+        supervisor.ordered[children.procs["world"].pid] = "kill"
+        children.procs["world"].wait(timeout=20)
+        supervisor.watch(7)
+        assert supervisor.failure is None and not supervisor.done()  # waiting for `ctl spawn --role world`
+        clock.sleep(0.3)
+        supervisor.watch(7)
+        assert supervisor.failure.startswith("world was killed through ctl at tick 7")
+    finally:
+        children.procs["a0"].kill()
+
+    monkeypatch.setattr(policy, "STALL_WARN_S", 0.05)
+    monkeypatch.setattr(policy, "STALL_FAIL_S", 0.3)
+    supervisor, children = supervised(tmp_path, {"world": SLEEP, "a0": SLEEP})
+    try:
+        supervisor.held.add("world")  # stopped through ctl: held, not stalled
+        for tick in (1, 2, 2, 2):
+            supervisor.watch(tick)
+            clock.sleep(0.15)
+        assert supervisor.failure is None
+        supervisor.held.clear()
+        for _ in range(4):
+            supervisor.watch(2)
+            clock.sleep(0.15)
+        assert supervisor.failure.startswith("the swarm has not ticked for") and "since tick 2" in supervisor.failure
+    finally:
+        for proc in children.procs.values():
+            proc.kill()

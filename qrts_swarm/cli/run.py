@@ -29,6 +29,8 @@ SUMMARY_KEYS = ("run_id", "engine", "agents", "iterations", "wall_s", "ticks_per
 @deadline_option("bus, lockstep: seconds a silent live member is waited for.")
 def run(config_file, engine, out, quiet, deadline, **flags) -> None:
     """Train the swarm (the main job) and write the run directory."""
+    from qrts_swarm.engine.run import verdict
+
     cfg = load_config(config_file, flags)
     if engine == "inprocess":
         from qrts_swarm.engine.run import run_inprocess
@@ -45,6 +47,7 @@ def run(config_file, engine, out, quiet, deadline, **flags) -> None:
     for key in SUMMARY_KEYS:
         click.echo(f"{key:>16}: {summary.get(key)}")
     click.echo(f"{'run directory':>16}: {out}")
+    click.echo(f"{'the run':>16}: {verdict(summary)}")
     if summary.get("failure"):  # the supervisor gave up: what was learned is written, the run did not finish
         fail(summary["failure"], code=1)
 

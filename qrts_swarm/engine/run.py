@@ -25,10 +25,18 @@ def new_run_id() -> str:
     return time.strftime("r%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
 
 
+def run_status(completed: bool, interrupted: bool) -> str:
+    """summary.json "status": "interrupted" (Ctrl-C, whatever was run), "completed" (every planned tick),
+    else "failed" (it ended short by itself)."""
+    return "interrupted" if interrupted else "completed" if completed else "failed"
+
+
 def summarize(result: TrainResult, *, run_id: str, engine: str, members: list[dict[str, Any]],
-              faults: list[dict[str, Any]] | None = None, bus: dict[str, Any] | None = None) -> dict[str, Any]:
+              faults: list[dict[str, Any]] | None = None, bus: dict[str, Any] | None = None,
+              interrupted: bool = False) -> dict[str, Any]:
     """summary.json (docs/design.md, "The run directory") of a finished or interrupted run."""
     cfg = result.config
+    completed = result.ticks == cfg.episodes * cfg.iterations
     curve = mcr(result.rewards) if result.ticks else np.zeros(0)
     window = rundir.smoothing_window(cfg.agents, result.ticks)
     _, figures = curve_figures(curve, window)
@@ -42,8 +50,11 @@ def summarize(result: TrainResult, *, run_id: str, engine: str, members: list[di
         "agents": cfg.agents,
         "iterations": result.ticks,
         "episodes_planned": cfg.episodes,
+        "episodes_completed": result.ticks // cfg.iterations,
         "iterations_per_episode": cfg.iterations,
-        "completed": result.ticks == cfg.episodes * cfg.iterations,
+        "completed": completed,
+        "interrupted": interrupted,
+        "status": run_status(completed, interrupted),
         "wall_s": round(result.wall_s, 3),
         "ticks_per_s": round(result.ticks / result.wall_s, 1) if result.wall_s > 0 else None,
         "mcr_final": figures["mcr_final"],
@@ -51,6 +62,7 @@ def summarize(result: TrainResult, *, run_id: str, engine: str, members: list[di
         "convergence_iteration": figures["convergence_iteration"],
         "convergence_iteration_settled": figures["convergence_iteration_settled"],
         "success_rate": srp(result.inside) if result.ticks else None,
+        "srp_last_episode": _srp_last_episode(result),
         "q_swarm_sha256": rundir.q_swarm_sha256(result.q_swarm),
         "q_local_sha256": [rundir.q_swarm_sha256(q) for q in result.q_local],
         "members": members,
@@ -61,6 +73,25 @@ def summarize(result: TrainResult, *, run_id: str, engine: str, members: list[di
         "bus": bus or {},
         "host": socket.gethostname(),
     }
+
+
+def _srp_last_episode(result: TrainResult) -> float | None:
+    """Eq. 5 over the last episode run (whole or, for an interrupted run, the part of it that ran)."""
+    if not result.ticks:
+        return None
+    iterations = result.config.iterations
+    return srp(result.inside[(result.ticks - 1) // iterations * iterations:result.ticks])
+
+
+def verdict(summary: dict[str, Any]) -> str:
+    """The end of a run in words: converged or not, by the declared rule (metrics.convergence_iteration), and
+    the last episode's SRP."""
+    if not summary.get("iterations"):
+        return "no tick ran"
+    it = summary.get("convergence_iteration")
+    learned = (f"converged at iteration {it:,} (the smoothed MCR made 90 % of its rise)" if it is not None else
+               "did not converge (the smoothed MCR did not rise)")
+    return f"{learned}; the last episode's SRP: {summary['srp_last_episode']:.1f} % of robot-iterations on the track"
 
 
 def write_results(out: Path, result: TrainResult, summary: dict[str, Any]) -> None:
@@ -93,8 +124,7 @@ def run_inprocess(cfg: Config, out: Path, *, run_id: str | None = None, progress
     finally:
         signal.signal(signal.SIGINT, previous)
     members = [{"id": f"a{i}", "joined_tick": 0, "left_tick": result.ticks} for i in range(cfg.agents)]
-    summary = summarize(result, run_id=run_id, engine="inprocess", members=members)
-    summary["interrupted"] = interrupted["flag"]
+    summary = summarize(result, run_id=run_id, engine="inprocess", members=members, interrupted=interrupted["flag"])
     write_results(out, result, summary)
     return summary
 

@@ -51,6 +51,7 @@ class ControlServer:
         now = time.monotonic()
         for node_id in [n for n, at in self._cont_at.items() if at <= now]:
             del self._cont_at[node_id]
+            self.supervisor.held.discard(node_id)
             try:
                 os.kill(self._pid_of(node_id), signal.SIGCONT)
             except (ValueError, ProcessLookupError):
@@ -104,6 +105,10 @@ class ControlServer:
             if op in ("kill", "term"):  # the supervisor must not take this exit for a crash
                 self.supervisor.ordered[pid] = op
             os.kill(pid, SIGNALS[op])
+            if op == "stop":  # a swarm that stops ticking meanwhile is held, not stalled
+                self.supervisor.held.add(node_id)
+            else:
+                self.supervisor.held.discard(node_id)
             if op == "stop" and args.get("for_s") is not None:
                 self._cont_at[node_id] = time.monotonic() + float(args["for_s"])
             return {"id": node_id, "pid": pid, "signal": SIGNALS[op].name}

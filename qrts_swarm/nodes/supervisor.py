@@ -13,7 +13,9 @@ Each exit of a child is classified once:
   router. A crash is logged with the last line of the traceback, recorded (`crashes` in summary.json) and
   restarted with the node's own command (the world resumes from its snapshot, the coordinator and an agent
   from their checkpoints) up to MAX_CRASHES times per node; one more and the run fails. It also fails when
-  no agent is left for NO_AGENT_GRACE_S. A failure is one line naming the node, the cause and its log.
+  no agent is left for NO_AGENT_GRACE_S, or when the world's tick has not moved for STALL_FAIL_S while no
+  node is held by `ctl stop` (a warning every STALL_WARN_S before). A failure is one line naming the node,
+  the cause and its log.
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ log = logging.getLogger("qrts_swarm.nodes.launcher")
 MAX_CRASHES = 3  # restarts per node; the next crash of that node ends the run
 GONE_S = 120.0  # a world or coordinator killed through ctl and not spawned again within this long ends the run
 NO_AGENT_GRACE_S = 10.0  # time to `ctl spawn` an agent after the last one is gone
+STALL_WARN_S = 30.0  # no new world tick for this long: a warning (then again every STALL_WARN_S)
+STALL_FAIL_S = 300.0  # ... and for this long, with no node held by `ctl stop`: the run fails
 LEFT_BY_SIGNAL = {signal.SIGKILL, signal.SIGTERM, signal.SIGINT, signal.SIGHUP}
 CAUSE_CHARS = 300
 
@@ -72,11 +76,13 @@ class Supervisor:
         self.restarts: list[dict[str, Any]] = []
         self.failure: str | None = None
         self.ordered: dict[int, str] = {}  # pid -> the ctl op that signalled it (kill, term)
+        self.held: set[str] = set()  # nodes stopped through ctl (SIGSTOP) and not continued yet
         self.node_metrics: Callable[[str], dict | None] = lambda _name: None  # a node's last metrics, if seen
         self.tick = 0
         self._classified: set[int] = set()
         self._gone: dict[str, tuple[float, int]] = {}  # world/coordinator killed through ctl: (since, tick)
         self._no_agent_since: tuple[float, int] | None = None  # (since, tick): no agent running nor on the bus
+        self._ticked_at, self._warned_at = time.monotonic(), 0.0  # when the world's tick last moved; last warning
 
     def start(self, name: str) -> Any:
         """Start (or start again) child `name` with its role's command."""
@@ -96,13 +102,17 @@ class Supervisor:
         return proc is None or proc.poll() == 0
 
     def watch(self, tick: int) -> None:
-        """Classify every new exit (restart a crash, or fail), and check that a world and an agent remain."""
+        """Classify every new exit (restart a crash, or fail), and check that a world and an agent remain and
+        that the swarm ticks."""
+        now = time.monotonic()
+        if tick != self.tick:
+            self._ticked_at = now
         self.tick = tick
         for name, proc in list(self.children.procs.items()):
             if proc.poll() is not None and proc.pid not in self._classified:
                 self._classified.add(proc.pid)
                 self._exited(name, proc.pid, proc.returncode)
-        now = time.monotonic()
+        self._check_stall(now)
         for name, (since, tick_gone) in self._gone.items():
             if now - since > GONE_S:
                 self._fail(f"{name} was killed through ctl at tick {tick_gone} and not spawned again within "
@@ -115,6 +125,18 @@ class Supervisor:
             last = next((c for c in reversed(self.crashes) if c["role"] == "agent"), None)
             why = f"; the last crash: {last['id']} at tick {last['tick']}: {last['cause']}; see {last['log']}" if last else ""
             self._fail(f"no agent is left since tick {self._no_agent_since[1]} (for {NO_AGENT_GRACE_S:.0f} s){why}")
+
+    def _check_stall(self, now: float) -> None:
+        stalled = now - self._ticked_at
+        if stalled < STALL_WARN_S or self.held:
+            return
+        running = sorted(n for n in self.children.procs if self.children.running(n))
+        if stalled > STALL_FAIL_S:
+            self._fail(f"the swarm has not ticked for {stalled:.0f} s (since tick {self.tick}; running: "
+                       f"{', '.join(running)}); see {self._log('world')}")
+        elif now - self._warned_at >= STALL_WARN_S:
+            self._warned_at = now
+            log.warning("no new tick for %.0f s (tick %d); running: %s", stalled, self.tick, ", ".join(running))
 
     def _exited(self, name: str, pid: int, code: int) -> None:
         role, ordered = role_of(name), self.ordered.pop(pid, None)
