@@ -224,8 +224,8 @@ def test_a_record_of_40_robots_joining_over_time_round_trips_through_write_load_
     assert len(record._blocks) == -(-ticks // world_record.BLOCK_TICKS)  # rows of the ticks run, not of a planned run
     record.finish(ticks)
     record.write(tmp_path, ticks, world, 1.0)
-    meta, arrays = world_record.load_record(tmp_path)
-    assert meta["ticks"] == ticks and meta["robot_ids"] == [f"a{i}" for i in range(robots)]
+    meta, arrays = world_record.load_record(tmp_path, "run1")
+    assert meta["record"] == "world" and meta["ticks"] == ticks and meta["robot_ids"] == [f"a{i}" for i in range(robots)]
     assert [(m["joined_tick"], m["left_tick"]) for m in meta["members"]] == [(200 * i, ticks) for i in range(robots)]
     for name, array in expected.items():
         np.testing.assert_array_equal(arrays[name], array, err_msg=name)

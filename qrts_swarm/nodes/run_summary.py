@@ -35,8 +35,11 @@ def collect_tables(bus: Bus, cfg: Config) -> dict[str, Any]:
 def write_run(cfg: Config, out: Path, run_id: str, endpoint: str, tables: dict[str, Any], wall_s: float,
            interrupted: bool, faults: list[dict[str, Any]] | None = None,
            supervision: dict[str, Any] | None = None) -> dict:
-    record = load_record(out)
-    meta, arrays = record if record is not None else ({"ticks": 0, "robot_ids": [], "members": []}, {})
+    """summary.json and the run directory of a bus run, from the world's record of the whole run (world.json, else
+    the durable record of its snapshots: nodes/world_record.load_record); `supervision`'s keys (the launcher's
+    crashes, restarts, status, failure) go into the summary as given, its "status" over the computed one."""
+    record = load_record(out, run_id)
+    meta, arrays = record if record is not None else ({"ticks": 0, "robot_ids": [], "members": [], "record": None}, {})
     ids = sorted(set(meta["robot_ids"]) | set(tables["agents"]), key=agent_index)
     q_local, table_source = [], {}
     for agent in ids:  # queried, else the agent's last checkpoint, else zeros
@@ -66,8 +69,8 @@ def write_run(cfg: Config, out: Path, run_id: str, endpoint: str, tables: dict[s
                          certificate=meta.get("certificate", {}), wall_s=meta.get("wall_s", wall_s), ticks=ticks,
                          pose_samples=pose_samples, pose_every=pose_every)
     summary = summarize(result, run_id=run_id, engine="bus", members=meta["members"], bus=_bus_stats(out),
-                        faults=faults)
-    summary.update(interrupted=interrupted, launcher_wall_s=round(wall_s, 3), endpoint=endpoint, agent_ids=ids, table_source=table_source,
+                        faults=faults, interrupted=interrupted)
+    summary.update(record=meta["record"], launcher_wall_s=round(wall_s, 3), endpoint=endpoint, agent_ids=ids, table_source=table_source,
                    q_swarm_matches_members=bool(np.array_equal(q_swarm, global_table)),
                    late_ticks=meta.get("late_ticks", 0), deadline_misses=meta.get("deadline_misses", 0))
     summary.update(supervision or {})  # the launcher's crashes, restarts and failure (nodes/supervisor.py)

@@ -85,6 +85,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
         snapshot_from, obs = tick, None
         period = 1.0 / REALTIME_HZ
         clock_start = time.monotonic() - tick * period
+        record.started_at = record.started_at or time.time()  # from the snapshot on a resume: wall_s is the run's
         world.observe()  # loads the compiled sensor kernels before the loop's CPU count starts
         node.loop_started()
         for episode, iteration in _iterations(cfg, tick):
@@ -113,7 +114,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
                                      late_ticks=record.late_ticks, deadline_misses=record.deadline_misses)
         record.finish(tick)
         if out is not None:
-            record.write(out, tick, world, time.monotonic() - clock_start)
+            record.write(out, tick, world, time.time() - record.started_at)
             merge_chunks(snapshot_dir(out), record, snapshot_from)
         node.publish_metrics(tick, done=1, mcr=record.recent_mcr())
         log.info("world: %d ticks, %d late, %d deadline misses", tick, record.late_ticks, record.deadline_misses)

@@ -63,7 +63,8 @@ def save_snapshot(out, run_id, record, since, tick, episode, iteration, swarm) -
              "avoiding_ticks": swarm.world.avoiding_ticks.tolist(), "robots": dict(swarm.robots),
              "lockstep": list(swarm.members), "last_actions": swarm.last_actions.tolist(), "members": [dict(m) for m in record.members],
              "robot_ids": sorted(record.robot_ids.items()), "late": [record.late_ticks, record.late_acts,
-                                                                     record.deadline_misses]}
+                                                                     record.deadline_misses],
+             "started_at": record.started_at}
     # JSON, not pickle: loading a run directory must never run code from it (floats round-trip exactly)
     rundir.atomic_write_bytes(folder / SNAPSHOT_FILE, json.dumps(state).encode())
     _compact(folder, record, tick)  # after the state: a merged chunk never reaches past the snapshot on disk
@@ -125,12 +126,14 @@ def load_snapshot(out: Path, run_id: str, record: Record) -> dict | None:
                 record.put_chunk(since, data, state["tick"])
         members, robot_ids = list(state["members"]), {int(robot): str(agent) for robot, agent in state["robot_ids"]}
         late_ticks, late_acts, deadline_misses = (int(v) for v in state["late"])
+        started_at = None if state.get("started_at") is None else float(state["started_at"])  # none before 0.4
     except (OSError, ValueError, KeyError, TypeError, EOFError) as exc:
         if not isinstance(exc, FileNotFoundError):
             log.warning("world: cannot resume from %s (%s); starting the run from tick 0", path, exc)
         return None
     record.members, record.robot_ids = members, robot_ids
     record.late_ticks, record.late_acts, record.deadline_misses = late_ticks, late_acts, deadline_misses
+    record.started_at = started_at
     return state
 
 
@@ -146,6 +149,7 @@ class Record:
         self.robot_ids: dict[int, str] = {}
         self.members: list[dict] = []
         self.late_ticks = self.late_acts = self.deadline_misses = 0
+        self.started_at: float | None = None  # Unix time of the run's first tick, kept across world restarts
         self._recent: list[float] = []
 
     def _fit(self, robot: int) -> None:
@@ -228,24 +232,54 @@ class Record:
         self._recent.clear()
         return value
 
-    def write(self, out: Path, ticks: int, world: World, wall_s: float) -> None:
+    def files(self, ticks: int, violations: dict, certificate: dict, wall_s: float | None) -> tuple[dict, dict]:
+        """world.json's fields and world.npz's arrays of the record's ticks [0, ticks) (wall_s None: unknown)."""
         n = len(self.robot_ids)
+        arrays = {name: array[..., :n] for name, array in self.chunk(0, ticks).items()}
+        meta = {"ticks": ticks, **({} if wall_s is None else {"wall_s": round(wall_s, 3)}),
+                "robot_ids": [self.robot_ids[i] for i in range(n)], "members": self.members, "violations": violations,
+                "certificate": certificate, "late_ticks": self.late_ticks, "late_acts": self.late_acts,
+                "deadline_misses": self.deadline_misses}
+        return meta, {**arrays, "pose_every": np.int64(POSE_EVERY)}
+
+    def write(self, out: Path, ticks: int, world: World, wall_s: float) -> None:
+        meta, arrays = self.files(ticks, world.violations.to_dict(), world.avoidance.stats.to_dict(), wall_s)
         buf = io.BytesIO()
-        np.savez(buf, **{name: array[..., :n] for name, array in self.chunk(0, ticks).items()},
-                 pose_every=np.int64(POSE_EVERY))
+        np.savez(buf, **arrays)
         rundir.atomic_write_bytes(out / "world.npz", buf.getvalue())
-        rundir.write_json(out / "world.json", {
-            "ticks": ticks, "wall_s": round(wall_s, 3), "robot_ids": [self.robot_ids[i] for i in range(n)],
-            "members": self.members, "violations": world.violations.to_dict(),
-            "certificate": world.avoidance.stats.to_dict(), "late_ticks": self.late_ticks,
-            "late_acts": self.late_acts, "deadline_misses": self.deadline_misses})
+        rundir.write_json(out / "world.json", meta)
 
 
-def load_record(out: Path) -> tuple[dict, dict[str, np.ndarray]] | None:
-    """(world.json, world.npz arrays) of a run directory, or None if the world wrote none."""
+def load_record(out: Path, run_id: str) -> tuple[dict, dict[str, np.ndarray]] | None:
+    """The run's record as (world.json fields, world.npz arrays), meta "record" saying whence: "world", the files
+    a world wrote when its loop ended; else "snapshot", the durable record up to the last snapshot tick (no
+    world ended its loop after it: one was killed, or stopped while starting again); None if there is neither."""
+    final = _load_final(out)
+    if final is not None and final[0]["ticks"] >= _snapshot_tick(out, run_id):
+        return final
+    record = Record()
+    state = load_snapshot(out, run_id, record)
+    if state is None:
+        return final
+    record.finish(state["tick"])
+    meta, arrays = record.files(state["tick"], state["violations"].to_dict(), {}, None)
+    return {**meta, "record": "snapshot"}, arrays
+
+
+def _load_final(out: Path) -> tuple[dict, dict[str, np.ndarray]] | None:
     try:
         meta = json.loads((out / "world.json").read_text())
+        meta["ticks"] = int(meta["ticks"])
         with np.load(out / "world.npz") as data:
-            return meta, {k: np.array(data[k]) for k in data.files}
-    except (OSError, ValueError):
+            return {**meta, "record": "world"}, {k: np.array(data[k]) for k in data.files}
+    except (OSError, ValueError, KeyError, TypeError):
         return None
+
+
+def _snapshot_tick(out: Path, run_id: str) -> int:
+    """The tick of this run's snapshot on disk, 0 if none (it is read whole, and checked, only when needed)."""
+    try:
+        state = json.loads((snapshot_dir(out) / SNAPSHOT_FILE).read_bytes())
+        return int(state["tick"]) if isinstance(state, dict) and state.get("run_id") == run_id else 0
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0
