@@ -126,7 +126,7 @@ def load_snapshot(out: Path, run_id: str, record: Record) -> dict | None:
                 record.put_chunk(since, data, state["tick"])
         members, robot_ids = list(state["members"]), {int(robot): str(agent) for robot, agent in state["robot_ids"]}
         late_ticks, late_acts, deadline_misses = (int(v) for v in state["late"])
-        started_at = None if state.get("started_at") is None else float(state["started_at"])  # none before 0.4
+        started_at = None if state.get("started_at") is None else float(state["started_at"])  # older snapshots have none
     except (OSError, ValueError, KeyError, TypeError, EOFError) as exc:
         if not isinstance(exc, FileNotFoundError):
             log.warning("world: cannot resume from %s (%s); starting the run from tick 0", path, exc)
@@ -135,7 +135,6 @@ def load_snapshot(out: Path, run_id: str, record: Record) -> dict | None:
     record.late_ticks, record.late_acts, record.deadline_misses = late_ticks, late_acts, deadline_misses
     record.started_at = started_at
     return state
-
 
 
 class Record:
