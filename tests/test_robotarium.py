@@ -1,30 +1,19 @@
 """The rps 2.1 drop-in (qrts_swarm.robotarium) and `qrts-swarm rps`, against the real rps 2.1 (its own venv,
 tests/rps_envs.py) and its real cvxopt: same numbers from the controllers and transformations, the same
-QP optimum from the certificates, the same end state and report from an unmodified example script."""
+QP optimum from the certificates, the same end state and report from an unmodified example script.
+tests/test_rps_dropin.py: every rps 2.1 module, the graph utilities and --certificates rps."""
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
-import textwrap
 
 import numpy as np
 import pytest
 
-from qrts_swarm.ops.bench.rps_scripts import RETRACE_DISTANCE
-from rps_envs import RPS2_SOURCE, rps2_python
-
-EXAMPLES = RPS2_SOURCE / "rps" / "examples"
-REFERENCE = RPS2_SOURCE.parents[1] / "qrts_swarm" / "ops" / "bench" / "rps_reference.py"
-
-
-def _under_rps2(code: str, data) -> object:
-    """Run code under rps 2.1 with `data` (JSON) bound; it prints one JSON value, returned here."""
-    done = subprocess.run([rps2_python(), "-c", "import json, sys, numpy as np\ndata = json.loads(sys.stdin.read())\n"
-                           + textwrap.dedent(code)], input=json.dumps(data), capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-2000:]
-    return json.loads(done.stdout.strip().splitlines()[-1])
+from qrts_swarm.ops.bench.rps_scripts import EXACT_DISTANCE, report_lines
+from rps_envs import EXAMPLES, run_dropin, run_rps2
+from rps_envs import under_rps2 as _under_rps2
 
 
 def _cases(seed: int, count: int, n: int, spacing: float = 0.3):
@@ -114,49 +103,30 @@ def test_certificates_reach_rps_2_1s_optimum(factory, radius, gain, projection):
     assert active >= 6  # the cases exercised the pair rows, not only the feasible shortcut
 
 
-def _run_both(script, tmp_path, seed=1):
-    ours = subprocess.run([sys.executable, "-m", "qrts_swarm", "rps", "--no-figure", "--fast", "--seed", str(seed),
-                           "--record", str(tmp_path / "ours.json"), str(script)], capture_output=True, text=True,
-                          timeout=600, cwd=tmp_path)
-    theirs = subprocess.run([rps2_python(), str(REFERENCE), "--seed", str(seed), "--record",
-                             str(tmp_path / "theirs.json"), str(script)], capture_output=True, text=True, timeout=600,
-                            cwd=tmp_path, env={"MPLBACKEND": "Agg", "PATH": "/usr/bin:/bin"})
-    assert ours.returncode == 0, ours.stderr[-2000:]
-    assert theirs.returncode == 0, theirs.stderr[-2000:]
-    return (ours, json.loads((tmp_path / "ours.json").read_text())), \
-        (theirs, json.loads((tmp_path / "theirs.json").read_text()))
-
-
-@pytest.mark.parametrize("script", ["sensors/sensor_readings.py",
-                                    # its three per-step figures are drawn headless only at savefig
-                                    "state_estimation/extended_kalman_filter/ekf_experiment.py"])
-def test_an_unmodified_example_reaches_rps_2_1s_end_state_and_report(script, tmp_path):
-    """One robot, so no certificate QP: the same steps as rps 2.1 to the end (docs/robotarium.md's table)."""
-    (ours, mine), (theirs, reference) = _run_both(EXAMPLES / script, tmp_path)
+@pytest.mark.parametrize("script, args", [("sensors/sensor_readings.py", ()),
+                                          # its three per-step figures are drawn headless only at savefig
+                                          ("state_estimation/extended_kalman_filter/ekf_experiment.py",
+                                           ("--cycles", "1"))])
+def test_an_unmodified_example_reaches_rps_2_1s_end_state_and_report(script, args, tmp_path):
+    """One robot, so no certificate QP: by default too, the same steps as rps 2.1 to the end (docs/robotarium.md)."""
+    (ours, mine), (theirs, reference) = run_dropin(EXAMPLES / script, tmp_path, args=args), \
+        run_rps2(EXAMPLES / script, tmp_path, args=args)
     assert mine["iterations"] == reference["iterations"]  # same drive from the chargers, same waypoints
     assert mine["errors"] == reference["errors"]
     np.testing.assert_allclose(np.array(mine["poses"])[:2], np.array(reference["poses"])[:2], atol=0.05)
-    report = [line for line in theirs.stdout.splitlines() if "errors" in line.lower()]
-    assert report and all(line in ours.stdout for line in report)  # rps 2.1's verdict, word for word
+    assert report_lines(theirs.stdout) and report_lines(ours.stdout) == report_lines(theirs.stdout)  # word for word
 
 
 @pytest.mark.parametrize("script", ["go_to_goal/go_to_point_si.py", "sensors/distance_sensor_avoidance.py"])
-def test_with_rps_2_1s_certificates_the_drop_in_retraces_rps_2_1(script, tmp_path):
-    """All but the solver is rps 2.1's: with its cvxopt certificate module in place of OSQP, the drop-in takes
-    rps 2.1's steps. go_to_point_si's charger drive meets deadlock waypoints (rps 2.1 hands isin a boolean
-    mask, so robots 0 and 1 never get one); distance_sensor_avoidance steers on the noisy range sensors."""
-    theirs = subprocess.run([rps2_python(), str(REFERENCE), "--seed", "1", "--record", str(tmp_path / "theirs.json"),
-                             str(EXAMPLES / script)], capture_output=True, text=True, timeout=600, cwd=tmp_path,
-                            env={"MPLBACKEND": "Agg", "PATH": "/usr/bin:/bin"})
-    retrace = subprocess.run([sys.executable, "-m", "qrts_swarm.ops.bench.rps_retrace", "--seed", "1", "--record",
-                              str(tmp_path / "retrace.json"), str(EXAMPLES / script)], capture_output=True, text=True,
-                             timeout=600, cwd=tmp_path)
-    assert theirs.returncode == 0, theirs.stderr[-2000:]
-    assert retrace.returncode == 0, retrace.stderr[-2000:]
-    reference, mine = (json.loads((tmp_path / f"{name}.json").read_text()) for name in ("theirs", "retrace"))
+def test_with_certificates_rps_the_drop_in_retraces_rps_2_1(script, tmp_path):
+    """--certificates rps computes what rps 2.1 computes: its steps, its errors, its end state to EXACT_DISTANCE.
+    go_to_point_si's charger drive meets deadlock waypoints (rps 2.1 hands isin a boolean mask, so robots 0 and
+    1 never get one); distance_sensor_avoidance steers on the noisy range sensors with the script's own QP."""
+    (_, reference), (ours, mine) = run_rps2(EXAMPLES / script, tmp_path), \
+        run_dropin(EXAMPLES / script, tmp_path, certificates="rps")
     assert (mine["drive_iterations"], mine["iterations"]) == (reference["drive_iterations"], reference["iterations"])
     assert mine["errors"] == reference["errors"]
-    np.testing.assert_allclose(np.array(mine["poses"]), np.array(reference["poses"]), rtol=0, atol=RETRACE_DISTANCE)
+    np.testing.assert_allclose(np.array(mine["poses"]), np.array(reference["poses"]), rtol=0, atol=EXACT_DISTANCE)
 
 
 def test_rps_imports_resolve_to_the_drop_in_although_the_pypi_rps_is_installed(tmp_path):
@@ -170,7 +140,7 @@ def test_rps_imports_resolve_to_the_drop_in_although_the_pypi_rps_is_installed(t
 
 
 @pytest.mark.parametrize("body, code, says", [
-    ("import rps.utilities.graph\n", 2, "rps.utilities.graph is not offered by the qrts-swarm drop-in"),
+    ("import rps.utilities.planner\n", 2, "rps.utilities.planner is not a module of rps 2.1, so the qrts-swarm drop-in"),
     ("raise RuntimeError('boom')\n", 1, "raised RuntimeError: boom"),
 ])
 def test_bad_scripts_end_in_one_line(tmp_path, body, code, says):

@@ -22,14 +22,19 @@ from qrts_swarm.cli.common import fail
               "(rps draws the chargers' poses, random poses and sensor noise from them).")
 @click.option("--record", type=click.Path(dir_okay=False), default=None,
               help="Write the last Robotarium's end state here (JSON: poses, iterations, errors), even if it raised.")
-def rps(script, script_args, no_figure, fast, seed, record) -> None:
+@click.option("--certificates", type=click.Choice(["osqp", "rps"]), default="osqp", show_default=True,
+              help="osqp: the drop-in's certificates (exact optima, warm-started) and vectorised code; rps: rps 2.1's "
+              "own cvxopt certificates, transformations, controllers, sensors and step, for the Robotarium's exact "
+              "numbers (needs cvxopt).")
+def rps(script, script_args, no_figure, fast, seed, record, certificates) -> None:
     """Run SCRIPT (an rps 2.1 script: `import rps.robotarium as robotarium`, ...) unchanged on qrts-swarm's world;
-    arguments after SCRIPT are the script's."""
+    every module of rps 2.1 is offered; arguments after SCRIPT are the script's."""
     from qrts_swarm.robotarium.runner import NotOffered, end_state, run_script
 
     path = Path(script)
     try:
-        run_script(path, list(script_args), seed=seed, figure=not no_figure, real_time=not fast)
+        run_script(path, list(script_args), seed=seed, figure=not no_figure, real_time=not fast,
+                   certificates=certificates)
     except NotOffered as exc:
         fail(str(exc))
     except SystemExit as exc:  # the script's own exit

@@ -8,7 +8,8 @@ counts and report (debug(); call_at_scripts_end, the PyPI rps's name for it, is 
 Every random draw (chargers, poses, deadlock waypoints, sensor noise) is rps 2.1's, in its order,
 from Python's random and numpy's global generator, so a seeded script meets the same numbers.
 What differs (docs/robotarium.md): the certificates are exact OSQP optima (rps: cvxopt, reltol
-1e-2), the loops are vectorised, and `REAL_TIME = False` (qrts-swarm rps --fast) drops the throttle.
+1e-2), the loops are vectorised, unless CERTIFICATES, CONTROLLERS, SENSORS and EULER_STEP are rps
+2.1's own (--certificates rps), and `REAL_TIME = False` (qrts-swarm rps --fast) drops the throttle.
 """
 
 from __future__ import annotations
@@ -19,17 +20,21 @@ import numpy as np
 
 from qrts_swarm.core.dynamics import unicycle_step
 from qrts_swarm.robotarium.robotarium_abc import ROBOT, ARobotarium
-from qrts_swarm.robotarium.utilities.barrier_certificates import create_uni_barrier_certificate
-from qrts_swarm.robotarium.utilities.controllers import create_pose_controller_hybrid
+from qrts_swarm.robotarium.utilities import barrier_certificates, controllers, sensors
 from qrts_swarm.robotarium.utilities.misc import (create_at_pose, determine_font_size, generate_initial_poses,
                                                   generate_random_poses)
-from qrts_swarm.robotarium.utilities.sensors import simulate_distance_sensors
 
 
 class Robotarium(ARobotarium):
     """The Robotarium simulator of rps 2.1 (see the module's docstring for its arguments)."""
 
     REAL_TIME = True  # False: sim_in_real_time is ignored, every step returns at once
+    # the numerical code runs go through: the drop-in's (OSQP, vectorised, the core's Euler step), or rps 2.1's
+    # own (qrts-swarm rps --certificates rps sets qrts_swarm.robotarium.rps21's: runner.use_certificates)
+    CERTIFICATES = barrier_certificates
+    CONTROLLERS = controllers
+    SENSORS = sensors
+    EULER_STEP = staticmethod(unicycle_step)
 
     def __init__(self, **kwargs):
         number_of_robots = kwargs.get("number_of_robots", -1)
@@ -76,9 +81,9 @@ class Robotarium(ARobotarium):
             init_label = self._axes_handle.text(0, -0.5, "...INITIALIZING...", fontsize=determine_font_size(self, 0.1),
                                                 color="b", fontweight="bold", horizontalalignment="center",
                                                 verticalalignment="center", zorder=999)
-        barrier = create_uni_barrier_certificate()
-        controller = create_pose_controller_hybrid(angular_velocity_limit=np.pi / 3.0, position_epsilon=0.03,
-                                                   position_error=0.05, rotation_error=0.1)
+        barrier = self.CERTIFICATES.create_uni_barrier_certificate()
+        controller = self.CONTROLLERS.create_pose_controller_hybrid(
+            angular_velocity_limit=np.pi / 3.0, position_epsilon=0.03, position_error=0.05, rotation_error=0.1)
         at_pose = create_at_pose(position_error=0.05, rotation_error=0.2)
         n = self.number_of_robots
         x = self.get_poses()
@@ -140,14 +145,19 @@ class Robotarium(ARobotarium):
         self._iteration += 1
         self._velocities = self._threshold(self._velocities)
         self._velocities_old = self._velocities.copy()
-        self._poses = unicycle_step(self._poses, self._velocities, ROBOT)
+        self._poses = self.EULER_STEP(self._poses, self._velocities, ROBOT)
         if self._distance_sensors_enabled:
-            self._distances = simulate_distance_sensors(
+            self._distances = self.SENSORS.simulate_distance_sensors(
                 self._poses, self.obstacles, self.DISTANCE_SENSORS_ORIENTATION, self.ROBOT_DIAMETER, self.CENTER_OFFSET,
                 self.DISTANCE_SENSOR_RANGE, self.DISTANCE_SENSOR_ERROR, self.DISTANCE_SENSOR_DROPOUT_PROB,
                 self.DISTANCE_SENSOR_OUTLIER_PROB)
             self._distance_endpoints = self._calculate_endpoints(self._distances)
-        self._simulate_imu_and_encoders()
+        # rps 2.1's sensor models, in its order: each draws its noise from numpy's global generator
+        self.simulate_encoder_readings()
+        self.simulate_accelerations()
+        self.simulate_gyros()
+        self.simulate_magnetometers()
+        self.simulate_orientations()
         if self.show_figure:
             self._draw_robots()
             if not self.initializing and self._distance_sensors_enabled and self.show_distance_endpoints:
@@ -159,13 +169,16 @@ class Robotarium(ARobotarium):
                 pass
             self._previous_render_time = time.time()
 
-    def _simulate_imu_and_encoders(self):
-        """rps 2.1's encoders, accelerometer, gyro, magnetometer and fused yaw, noise drawn in its order."""
-        n, dt = self.number_of_robots, self.TIME_STEP
-        delta = self._uni_to_diff(self._velocities) * dt * self.ENCODER_COUNTS_PER_REVOLUTION * self.MOTOR_GEAR_RATIO \
-            / (2 * np.pi)
+    def simulate_encoder_readings(self):
+        """rps 2.1's encoder counts: the wheels' turn this step, its count-scaled noise, rounded."""
+        delta = self._uni_to_diff(self._velocities) * self.TIME_STEP * self.ENCODER_COUNTS_PER_REVOLUTION \
+            * self.MOTOR_GEAR_RATIO / (2 * np.pi)
         delta += self.ENCODER_NOISE_STD * np.sqrt(np.maximum(np.abs(delta), 1.0)) * np.random.randn(*delta.shape)
         self._encoders += np.round(delta)
+
+    def simulate_accelerations(self):
+        """rps 2.1's accelerometer: translational, tangential and centripetal at the IMU, gravity, noise."""
+        n, dt = self.number_of_robots, self.TIME_STEP
         linear_acc = (self._velocities[0] - self._velocities_old[0]) / dt
         angular_acc = (self._velocities[1] - self._velocities_old[1]) / dt
         omega = self._velocities[1]
@@ -173,13 +186,22 @@ class Robotarium(ARobotarium):
         acc = np.vstack((linear_acc - angular_acc * imu_y - omega ** 2 * imu_x,
                          angular_acc * imu_x - omega ** 2 * imu_y, np.full(n, -9.81)))
         self._accelerations = acc + self.ACCELEROMETER_NOISE_STDS.reshape(3, 1) * np.random.randn(3, n)
-        self._gyros = np.vstack((np.zeros(n), np.zeros(n), omega)) + \
+
+    def simulate_gyros(self):
+        n = self.number_of_robots
+        self._gyros = np.vstack((np.zeros(n), np.zeros(n), self._velocities[1])) + \
             self.GYRO_NOISE_STDS.reshape(3, 1) * np.random.randn(3, n)
-        theta = self._poses[2]
-        self._magnetic_fields = np.vstack((self.MAGNETOMETER_XY_AVG * np.cos(theta), -self.MAGNETOMETER_XY_AVG * np.sin(theta),
-                                           self.MAGNETOMETER_Z_AVG * np.ones(n))) + \
-            self.MAGNETOMETER_NOISE_STDS.reshape(3, 1) * np.random.randn(3, n)
-        self._orientations = np.mod(theta * (180.0 / np.pi) + self.ORIENTATION_NOISE_STD * np.random.randn(n), 360.0)
+
+    def simulate_magnetometers(self):
+        n, theta = self.number_of_robots, self._poses[2]
+        field = np.vstack((self.MAGNETOMETER_XY_AVG * np.cos(theta), -self.MAGNETOMETER_XY_AVG * np.sin(theta),
+                           self.MAGNETOMETER_Z_AVG * np.ones(n)))
+        self._magnetic_fields = field + self.MAGNETOMETER_NOISE_STDS.reshape(3, 1) * np.random.randn(3, n)
+
+    def simulate_orientations(self):
+        n = self.number_of_robots
+        self._orientations = np.mod(self._poses[2] * (180.0 / np.pi) + self.ORIENTATION_NOISE_STD * np.random.randn(n),
+                                    360.0)
 
     def debug(self):
         """rps 2.1's end-of-run report: the simulated time, then the errors and warnings, or none."""

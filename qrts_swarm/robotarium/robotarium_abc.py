@@ -12,6 +12,7 @@ the wheel base is 0.11 m (ours 0.105). `ROBOT` is that RobotConfig, for the core
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 
 import matplotlib.patches as patches
 import matplotlib.pyplot as plt
@@ -25,9 +26,9 @@ from qrts_swarm.robotarium.patch_creation.gternal_patch import GTERNALRobotPatch
 _CORE = RobotConfig()
 
 
-class ARobotarium:
+class ARobotarium(ABC):
     """The base of Robotarium: constants (class attributes, as scripts read them: r.BOUNDARIES ...),
-    state, checks and figure."""
+    state, checks and figure; get_poses, initialize, step and debug are abstract, as in rps 2.1."""
 
     REDRAW = True  # False: the figure is built (scripts draw on r._axes_handle) but not redrawn each step
     last_created = None  # the newest instance, for qrts-swarm rps --record
@@ -98,6 +99,22 @@ class ARobotarium:
         self.initializing = True
         ARobotarium.last_created = self
 
+    @abstractmethod
+    def get_poses(self):
+        pass
+
+    @abstractmethod
+    def initialize(self, initial_conditions):
+        pass
+
+    @abstractmethod
+    def step(self):
+        pass
+
+    @abstractmethod
+    def debug(self):
+        pass
+
     def set_velocities(self, ids, velocities):
         assert velocities.shape[1] <= self.number_of_robots, (
             f"Column count of velocities ({velocities.shape[1]}) must be <= number_of_robots ({self.number_of_robots})")
@@ -133,6 +150,10 @@ class ARobotarium:
     def _uni_to_diff(self, dxu):
         r, l = self.WHEEL_RADIUS, self.BASE_LENGTH
         return np.vstack(((1 / (2 * r)) * (2 * dxu[0] - l * dxu[1]), (1 / (2 * r)) * (2 * dxu[0] + l * dxu[1])))
+
+    def _diff_to_uni(self, dxdd):
+        r, l = self.WHEEL_RADIUS, self.BASE_LENGTH
+        return np.vstack(((r / 2) * (dxdd[0] + dxdd[1]), (r / l) * (dxdd[1] - dxdd[0])))
 
     def _validate(self, errors):
         """rps 2.1's counts: ticks with a robot outside, colliding pairs per tick, ticks over the wheel limit."""

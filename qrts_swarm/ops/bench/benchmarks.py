@@ -502,7 +502,8 @@ def _outcomes(case: dict) -> str:
 
 @benchmark("rps_scripts")
 def bench_rps_scripts(quick: bool) -> dict:
-    """rps 2.1's example scripts under rps 2.1 and through `qrts-swarm rps`, side by side (ops/bench/rps_scripts.py)."""
+    """rps 2.1's example scripts under rps 2.1 and through `qrts-swarm rps` (default OSQP, and --certificates rps),
+    side by side (ops/bench/rps_scripts.py; QRTS_RPS_EXAMPLES names a folder of more examples)."""
     from qrts_swarm.ops.bench.rps_scripts import compare_examples
 
     return compare_examples(quick)

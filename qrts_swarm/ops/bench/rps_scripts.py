@@ -1,15 +1,18 @@
-"""The acceptance of the drop-in: every example script of rps 2.1 (third_party/), run unchanged under rps
-2.1 and through `qrts-swarm rps`, with the same seed, headless and unthrottled on both sides, side by
-side: wall time of the whole process (ratio = rps's / ours), the end state and the error counts.
+"""The acceptance of the drop-in: every example script of rps 2.1, run unchanged under rps 2.1 and through
+`qrts-swarm rps` in both certificate modes, with the same seed, headless and unthrottled everywhere, side by
+side: wall time of the whole process, the end state, the error counts and the report.
 
     qrts-swarm bench --only rps_scripts          # benchmarks.py registers it; needs .venv-rps2
+    QRTS_RPS_EXAMPLES=/path/to/robotarium_python_simulator/rps/examples qrts-swarm bench --only rps_scripts
 
-rps 2.1 runs in its own environment (QRTS_RPS2_PYTHON, else .venv-rps2/bin/python, as .ci/run makes
-it) through rps_reference.py. The rule (docs/robotarium.md, fixed before the numbers): a script is
-accepted when both runs end normally, every robot ends within MATCH_DISTANCE of its rps 2.1 position
-(the examples' own position_error) and the error counts are equal. Where the end state differs, a third
-run on the drop-in with rps 2.1's own cvxopt certificates (rps_retrace.py) says whether the solver is
-all that differs: it must retrace rps 2.1 (RETRACE_DISTANCE, same iterations and error counts).
+The examples: those of the vendored rps 2.1.0 (third_party/), and those of a folder the user names in
+QRTS_RPS_EXAMPLES (the Robotarium's GitHub repository has more than its 2.1.0 release; they are not
+vendored, see docs/robotarium.md); a script there with the same path and bytes as a vendored one is
+the same example, run once. rps 2.1 runs in its own environment (QRTS_RPS2_PYTHON, else
+.venv-rps2/bin/python, as .ci/run makes it) through rps_reference.py. The rule (docs/robotarium.md):
+an example is accepted when every run ends normally, (a) the default run (OSQP) prints rps 2.1's
+verdict line, and (b) the `--certificates rps` run ends within EXACT_DISTANCE of rps 2.1's end state,
+with its iterations and error counts.
 """
 
 from __future__ import annotations
@@ -27,10 +30,12 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[3]
 EXAMPLES = REPO / "third_party" / "robotarium_python_simulator-2.1.0" / "rps" / "examples"
 REFERENCE = Path(__file__).with_name("rps_reference.py")
-MATCH_DISTANCE = 0.05  # m
-RETRACE_DISTANCE = 1e-6  # m: rounding, not the solver (tests/test_robotarium.py asserts the same)
+EXACT_DISTANCE = 1e-6  # m: rps 2.1's own certificates leave only rounding (tests/test_robotarium.py asserts it too)
 SEED = 1
 TIMEOUT_S = 1800
+# rps 2.1's report (robotarium.py debug()): the line after "Your simulation took ..." is one of these
+VERDICTS = ("No errors or warnings in your simulation!", "No hard errors detected", "Errors detected")
+TOOK = "Your simulation took approximately"
 
 
 def rps2_python() -> Path | None:
@@ -38,95 +43,132 @@ def rps2_python() -> Path | None:
     return python if python.exists() else None
 
 
-def example_scripts() -> list[Path]:
-    """The examples that make a Robotarium (uni_ekf.py is a module one of them imports)."""
-    return sorted(p for p in EXAMPLES.rglob("*.py") if "robotarium.Robotarium(" in p.read_text())
+def _makes_robotarium(path: Path) -> bool:
+    return "robotarium.Robotarium(" in path.read_text()  # uni_ekf.py is a module an example imports
 
 
-def _timed(command: list[str], cwd: Path, record: Path) -> tuple[float, dict, str]:
+def example_scripts(extra: Path | None = None) -> list[tuple[str, Path, Path]]:
+    """(source, examples folder, script) of every example that makes a Robotarium: the vendored ones, then
+    those of `extra` that are not a vendored one (same path, same bytes)."""
+    scripts = [("rps 2.1.0 (vendored)", EXAMPLES, p) for p in sorted(EXAMPLES.rglob("*.py")) if _makes_robotarium(p)]
+    if extra is not None:
+        for path in sorted(extra.rglob("*.py")):
+            vendored = EXAMPLES / path.relative_to(extra)
+            if _makes_robotarium(path) and not (vendored.exists() and vendored.read_bytes() == path.read_bytes()):
+                scripts.append((str(extra), extra, path))
+    return scripts
+
+
+def report_lines(stdout: str) -> list[str]:
+    """The last debug() report in stdout, from its verdict line to its end (without the "took" line, which
+    names the iteration count); [] if the script printed none."""
+    lines = stdout.splitlines()
+    starts = [i for i, line in enumerate(lines) if line.startswith(TOOK)]
+    if not starts:
+        return []
+    report = []
+    for line in lines[starts[-1] + 1:]:
+        if line.strip() or report:
+            report.append(line)
+        if line.startswith(VERDICTS[0]) or line.startswith("         differences between") \
+                or line.startswith("Please fix the noted errors"):
+            break
+    return [line for line in report if line.strip()]
+
+
+def _run(command: list[str], cwd: Path, record: Path) -> dict:
+    """One run: its wall time, outcome ("ok" or the exit and last stderr line), end-state record and report."""
     start = time.perf_counter()
     done = subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=TIMEOUT_S,
                           env={**os.environ, "MPLBACKEND": "Agg"})
     seconds = time.perf_counter() - start
     state = json.loads(record.read_text()) if record.exists() else {"poses": None, "iterations": 0, "errors": {}}
-    verdict = "ok" if done.returncode == 0 else f"exit {done.returncode}: {done.stderr.strip().splitlines()[-1:]}"
-    return seconds, state, verdict
+    outcome = "ok" if done.returncode == 0 else f"exit {done.returncode}: {done.stderr.strip().splitlines()[-1:]}"
+    report = report_lines(done.stdout)
+    return {"s": seconds, "run": outcome, "iterations": state["iterations"],
+            "drive_iterations": state.get("drive_iterations"), "errors": state["errors"], "poses": state["poses"],
+            "verdict": report[0] if report else None, "report": report}
 
 
 def _distance(a: dict, b: dict) -> float | None:
-    """The largest distance between a robot's end positions in two records (None if one has no Robotarium)."""
-    if a["poses"] is None or b["poses"] is None:
+    """The largest distance between a robot's end positions in two runs (None if one has no Robotarium)."""
+    if a["poses"] is None or b["poses"] is None or np.shape(a["poses"]) != np.shape(b["poses"]):
         return None
     a, b = np.array(a["poses"]), np.array(b["poses"])
     return float(np.max(np.hypot(a[0] - b[0], a[1] - b[1])))
 
 
-def compare_script(script: Path, rps2: Path, seed: int = SEED) -> dict:
-    """One example under both (and, if the end states differ, retraced with rps 2.1's certificates); its case."""
-    with tempfile.TemporaryDirectory() as work:
+def compare_script(source: str, folder: Path, script: Path, rps2: Path, seed: int = SEED) -> dict:
+    """One example under rps 2.1 and under `qrts-swarm rps` with each certificate mode; its case."""
+    runs = {}
+    with tempfile.TemporaryDirectory() as work:  # the scripts' own files (data_saving's .npy) land here
         work = Path(work)
-        ours_t, ours, ours_run = _timed([sys.executable, "-m", "qrts_swarm", "rps", "--no-figure", "--fast", "--seed",
-                                         str(seed), "--record", str(work / "ours.json"), str(script)], work,
-                                        work / "ours.json")
-        theirs_t, theirs, theirs_run = _timed([str(rps2), str(REFERENCE), "--seed", str(seed), "--record",
-                                               str(work / "theirs.json"), str(script)], work, work / "theirs.json")
-        distance = _distance(ours, theirs)
-        retrace = None
-        if distance is None or distance > MATCH_DISTANCE:
-            _, retraced, retrace_run = _timed([sys.executable, "-m", "qrts_swarm.ops.bench.rps_retrace", "--seed",
-                                               str(seed), "--record", str(work / "retrace.json"), str(script)], work,
-                                              work / "retrace.json")
-            retrace_distance = _distance(retraced, theirs)
-            retrace = {"run": retrace_run, "iterations": retraced["iterations"],
-                       "drive_iterations": retraced.get("drive_iterations"), "errors": retraced["errors"],
-                       "max_position_difference_m": retrace_distance,
-                       "solver_only": retrace_run == "ok" and retrace_distance is not None
-                       and retrace_distance <= RETRACE_DISTANCE and retraced["iterations"] == theirs["iterations"]
-                       and retraced["errors"] == theirs["errors"]}
-    case = {"script": str(script.relative_to(EXAMPLES)), "seed": seed, "ours_s": ours_t, "rps_s": theirs_t,
-            "ratio": theirs_t / ours_t, "ours_run": ours_run, "rps_run": theirs_run,
-            # the scripts loop until done, so the two sides may run other step counts: the time per step too
-            "ratio_per_iteration": theirs_t * ours["iterations"] / (ours_t * theirs["iterations"])
-            if ours["iterations"] and theirs["iterations"] else None,
-            "iterations": {"ours": ours["iterations"], "rps": theirs["iterations"]},
-            "drive_iterations": {"ours": ours.get("drive_iterations"), "rps": theirs.get("drive_iterations")},
-            "errors": {"ours": ours["errors"], "rps": theirs["errors"]},
-            "max_position_difference_m": distance,
-            "end_state_match": distance is not None and distance <= MATCH_DISTANCE,
-            "same_errors": ours["errors"] == theirs["errors"], "retrace_with_rps_certificates": retrace}
-    case["accepted"] = ours_run == theirs_run == "ok" and case["end_state_match"] and case["same_errors"]
+        for name in ("osqp", "rps"):
+            runs[name] = _run([sys.executable, "-m", "qrts_swarm", "rps", "--no-figure", "--fast", "--certificates",
+                               name, "--seed", str(seed), "--record", str(work / f"{name}.json"), str(script)], work,
+                              work / f"{name}.json")
+        runs["rps2.1"] = _run([str(rps2), str(REFERENCE), "--seed", str(seed), "--record", str(work / "theirs.json"),
+                               str(script)], work, work / "theirs.json")
+    theirs = runs["rps2.1"]
+    case = {"script": str(script.relative_to(folder)), "source": source, "seed": seed}
+    for name in ("osqp", "rps"):
+        mine = runs[name]
+        distance = _distance(mine, theirs)
+        case[name] = {**{k: v for k, v in mine.items() if k != "poses"}, "max_position_difference_m": distance,
+                      "same_iterations": mine["iterations"] == theirs["iterations"],
+                      "same_errors": mine["errors"] == theirs["errors"],
+                      "same_verdict": mine["verdict"] is not None and mine["verdict"] == theirs["verdict"],
+                      "same_report": bool(mine["report"]) and mine["report"] == theirs["report"]}
+    case["rps2.1"] = {k: v for k, v in theirs.items() if k != "poses"}
+    exact = case["rps"]
+    case["rps"]["exact"] = exact["max_position_difference_m"] is not None \
+        and exact["max_position_difference_m"] <= EXACT_DISTANCE and exact["same_iterations"] and exact["same_errors"]
+    case["accepted"] = all(run["run"] == "ok" for run in runs.values()) and case["osqp"]["same_verdict"] \
+        and case["rps"]["exact"]
     return case
 
 
 def compare_examples(quick: bool) -> dict:
-    """Every example, ours then rps 2.1's, one run each (a run is seconds to minutes of simulated time)."""
-    result = {"description": "rps 2.1's example scripts: rps 2.1 (cvxopt) beside `qrts-swarm rps` (OSQP), whole "
-                             "process wall time, end state, errors", "cases": []}
+    """Every example, each run once per side (a run is seconds to minutes of simulated time)."""
+    result = {"description": "rps 2.1's example scripts: rps 2.1 (cvxopt) beside `qrts-swarm rps` by default (OSQP) "
+                             "and with --certificates rps (rps 2.1's cvxopt code); whole-process wall time, end state, "
+                             "errors, report", "cases": []}
     rps2 = rps2_python()
     if rps2 is None:
         result["note"] = "no rps 2.1 environment (.venv-rps2 or QRTS_RPS2_PYTHON): see .ci/run"
         return result
-    result["note"] = (f"seed {SEED}; headless (figure built, not redrawn) and unthrottled on both sides; accepted if "
-                      f"both end normally, every robot ends within {MATCH_DISTANCE} m of its rps 2.1 position and the "
-                      f"error counts are equal; a differing end state is retraced with rps 2.1's certificates")
-    for script in example_scripts():
-        result["cases"].append(compare_script(script, rps2))
+    extra = os.environ.get("QRTS_RPS_EXAMPLES")
+    if extra and not Path(extra).is_dir():
+        raise FileNotFoundError(f"QRTS_RPS_EXAMPLES={extra}: no such folder (a folder of rps 2.1 example scripts)")
+    result["note"] = (f"seed {SEED}; headless (figure built, not redrawn) and unthrottled on every side; accepted if "
+                      f"every run ends normally, the default run prints rps 2.1's verdict line and the "
+                      f"--certificates rps run ends within {EXACT_DISTANCE:g} m of rps 2.1's end state with its "
+                      f"iterations and error counts; examples: the vendored rps 2.1.0"
+                      + (f" and {extra}" if extra else " (QRTS_RPS_EXAMPLES names a folder of more)"))
+    for source, folder, script in example_scripts(Path(extra) if extra else None):
+        result["cases"].append(compare_script(source, folder, script, rps2))
     return result
 
 
+def _errors(errors: dict) -> str:
+    short = {"exceeded_actuator_limits": "actuator", "robots_too_close": "too close",
+             "robots_outside_boundaries": "outside"}
+    return ", ".join(f"{short.get(k, k)} {v}" for k, v in sorted(errors.items()) if v) or "none"
+
+
 def format_case(case: dict) -> str:
-    diff, retrace = case["max_position_difference_m"], case.get("retrace_with_rps_certificates")
-    drive = case.get("drive_iterations") or {}
-    line = (f"  {case['script']:<58} {'ACCEPTED' if case.get('accepted') else 'not accepted'}  ours "
-            f"{case['ours_s']:7.1f} s  rps {case['rps_s']:7.1f} s  ratio {case['ratio']:.1f}x (per iteration "
-            f"{case.get('ratio_per_iteration') or 0:.1f}x)  end "
-            f"{'same' if case['end_state_match'] else 'DIFFERS'} ({'-' if diff is None else f'{diff:.3f} m'})  "
-            f"iterations {case['iterations']['ours']}/{case['iterations']['rps']} (drive {drive.get('ours')}/"
-            f"{drive.get('rps')})  errors ours {case['errors']['ours'] or 'none'} rps "
-            f"{case['errors']['rps'] or 'none'}  runs {case['ours_run']}/{case['rps_run']}")
-    if retrace is not None:
-        rd = retrace["max_position_difference_m"]
-        line += (f"  retrace with rps's certificates: {'solver only' if retrace['solver_only'] else 'NOT the solver'}"
-                 f" ({'-' if rd is None else f'{rd:.1e} m'}, iterations {retrace['iterations']}, errors "
-                 f"{retrace['errors'] or 'none'}, run {retrace['run']})")
-    return line
+    osqp, exact, theirs = case["osqp"], case["rps"], case["rps2.1"]
+
+    def metres(d):
+        return "-" if d is None else f"{d:.1e} m"
+
+    return (f"  {case['script']:<50} {'ACCEPTED' if case['accepted'] else 'not accepted'}  "
+            f"default: verdict {'same' if osqp['same_verdict'] else 'DIFFERS'}, report "
+            f"{'same' if osqp['same_report'] else 'differs'}, end {metres(osqp['max_position_difference_m'])}, "
+            f"iterations {osqp['iterations']}, errors {_errors(osqp['errors'])}, {osqp['s']:.1f} s  |  "
+            f"--certificates rps: {'EXACT' if exact['exact'] else 'NOT exact'} "
+            f"({metres(exact['max_position_difference_m'])}, iterations {exact['iterations']}, errors "
+            f"{_errors(exact['errors'])}), {exact['s']:.1f} s  |  rps 2.1: iterations {theirs['iterations']} (drive "
+            f"{theirs['drive_iterations']}), errors {_errors(theirs['errors'])}, {theirs['s']:.1f} s, verdict "
+            f"{theirs['verdict']!r}  |  runs {osqp['run']}/{exact['run']}/{theirs['run']}"
+            f"  [{case['source']}]")

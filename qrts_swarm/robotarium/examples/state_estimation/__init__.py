@@ -1,0 +1,1 @@
+"""rps 2.1's rps.examples.state_estimation package."""
