@@ -117,23 +117,26 @@ def checkpoint(out: Path, agent_id: str, source: str, timeout: float = 20) -> tu
     raise AssertionError(f"no {source} checkpoint of {agent_id} within {timeout} s")
 
 
-@pytest.mark.parametrize("aggregation", ["coordinator", "p2p"])
-def test_bus_run_ends_with_the_same_tables_as_the_in_process_engine(tmp_path, aggregation):
-    cfg = Config(agents=3, episodes=2, iterations=150, aggregation=aggregation, seed=11)
+@pytest.mark.parametrize("aggregation, agents", [("coordinator", 3), ("p2p", 3)] +
+                         [(mode, 16) for mode in ("coordinator", "p2p", "relay", "independent")])
+def test_bus_run_ends_with_the_same_tables_as_the_in_process_engine(tmp_path, aggregation, agents):
+    episodes, iterations = (2, 150) if agents == 3 else (1, 120)  # 16 agents: 16 processes on the cores, fewer ticks
+    cfg = Config(agents=agents, episodes=episodes, iterations=iterations, aggregation=aggregation, seed=11)
     out = tmp_path / "bus"
     try:
-        done = subprocess.run(cli("run", "--engine", "bus", "--agents", "3", "--episodes", "2", "--iterations", "150",
-                                  "--aggregation", aggregation, "--seed", "11", "--out", str(out), "--quiet"),
-                              capture_output=True, timeout=80)
+        done = subprocess.run(cli("run", "--engine", "bus", "--agents", str(agents), "--episodes", str(episodes),
+                                  "--iterations", str(iterations), "--aggregation", aggregation, "--seed", "11",
+                                  "--out", str(out), "--quiet"), capture_output=True, timeout=80)
         assert done.returncode == 0, done.stdout.decode()[-2000:] + done.stderr.decode()[-2000:]
     finally:
         kill_everything(str(out))
     summary = json.loads((out / "summary.json").read_text())
     reference = train(cfg)
-    assert summary["iterations"] == reference.ticks == 300
+    assert summary["iterations"] == reference.ticks == episodes * iterations
     assert summary["q_swarm_sha256"] == rundir.q_swarm_sha256(reference.q_swarm)
     assert summary["q_local_sha256"] == [rundir.q_swarm_sha256(q) for q in reference.q_local]
-    assert summary["mcr_final"] == pytest.approx(float(reference.rewards.mean(axis=1)[-30:].mean()))
+    window = rundir.smoothing_window(agents, reference.ticks)  # the last value of the MCR curve's moving mean
+    assert summary["mcr_final"] == pytest.approx(float(reference.rewards.mean(axis=1)[-window:].mean()))
     assert np.abs(reference.q_swarm).max() > 0  # the runs learned something, so equal hashes mean something
     saved = np.load(out / "tables.npz")
     np.testing.assert_array_equal(saved["q_local"], reference.q_local)

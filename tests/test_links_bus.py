@@ -8,21 +8,23 @@ import json
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from qrts_swarm.bus import Bus, Inbox, SessionOptions
+from qrts_swarm.bus import Bus, Inbox, SessionOptions, keys
 from qrts_swarm.bus.codec import Rejected, decode, encode
 from qrts_swarm.bus.membership import Membership
-from qrts_swarm.core.config import Config, LinkConfig
+from qrts_swarm.bus.session import free_port, loopback_endpoint
+from qrts_swarm.core.config import Config, LinkConfig, RobotConfig
 from qrts_swarm.core.state import N_STATES
 from qrts_swarm.engine import rundir
 from qrts_swarm.engine.train import train
 from qrts_swarm.nodes.lockstep import Lockstep
 from qrts_swarm.nodes.run_config import run_q_bound
-from qrts_swarm.nodes.sharing import create_share
+from qrts_swarm.nodes.sharing import create_share, subscribe_ticks_and_rows
 from processes import processes_with  # tests/processes.py
 
 pytestmark = pytest.mark.timeout(120)
@@ -58,12 +60,17 @@ SCHEDULES = {
     # staleness 1: the rows ride the world's next tick (nodes/sharing.carries_rows)
     "coordinator, staleness 1, 30 % loss": Config(aggregation="coordinator", links=LinkConfig(staleness=1, loss=0.3)),
     "p2p, staleness 1, 0.5 m range": Config(aggregation="p2p", links=LinkConfig(staleness=1, comm_range=0.5)),
+    # 16 agents: relay rows of 16 origins a message, members past MemberTables' first capacity of 8
+    "relay, 16 agents, 30 % loss": Config(aggregation="relay", links=LinkConfig(loss=0.3)),
+    "relay, 16 agents, staleness 1, 30 % loss": Config(aggregation="relay", links=LinkConfig(staleness=1, loss=0.3)),
 }
+# 16 agents: 16 processes on the cores, so fewer ticks; the other schedules run 3 agents
+SIZES = {name: dict(agents=16, episodes=1, iterations=120) for name in SCHEDULES if "16 agents" in name}
 
 
 @pytest.mark.parametrize("name", SCHEDULES)
 def test_a_bus_run_under_a_fault_schedule_ends_with_its_in_process_twins_tables(tmp_path, name):
-    cfg = SCHEDULES[name].replace(agents=3, episodes=2, iterations=150, seed=11)
+    cfg = SCHEDULES[name].replace(**SIZES.get(name, dict(agents=3, episodes=2, iterations=150)), seed=11)
     summary = _bus_run(tmp_path / "bus", cfg)
     reference = train(cfg)
     assert summary["q_local_sha256"] == [rundir.q_swarm_sha256(q) for q in reference.q_local]
@@ -144,25 +151,66 @@ def test_forged_relayed_rows_are_counted_and_cannot_outlive_the_origins_next_row
     assert share.view[4, 0] == 0.5
 
 
-def test_the_world_carries_at_most_its_budget_a_tick_and_the_rest_on_the_next():
+def _wait_matched(bus: Bus, key: str) -> None:
+    """Until `bus` knows a subscriber of `key` (a put before that is lost)."""
+    publisher, deadline = bus.publisher(key), time.monotonic() + 5
+    while not publisher.matching_status.matching:
+        assert time.monotonic() < deadline, f"nobody subscribed to {key}"
+        time.sleep(0.01)
+
+
+def test_rows_a_tick_cannot_carry_reach_the_agents_before_it_at_256_relay_agents():
+    """256 relay agents: each q_rows sweeps a row of every origin, ~2.6 MB a tick against the 512 KiB a tick carries.
+    The agent's barrier of tick 5 must still find every peer's rows of tick 4 (before: the rest rode later ticks)."""
     from qrts_swarm.nodes import world
 
-    cfg = Config(agents=3, aggregation="p2p", links=LinkConfig(staleness=1))
-    bus = Bus.open(SessionOptions(mode="peer"), "rcarry", "world", "world", q_bound=run_q_bound(cfg), token=False)
+    n, run = 256, "rcarry"
+    cfg = Config(agents=n, aggregation="relay", links=LinkConfig(staleness=1), robot=RobotConfig(max_robots=n))
+    bound, members = run_q_bound(cfg), [f"a{k}" for k in range(n)]
+    endpoint = loopback_endpoint(free_port())
+    sender = Bus.open(SessionOptions(listen=[endpoint]), run, "world", "world", q_bound=bound, token=False)
+    receiver = Bus.open(SessionOptions(connect=[endpoint]), run, "agent", "a0", q_bound=bound, token=False)
     try:
-        carrier = world._RowCarrier(cfg, bus)
-        big = world.CARRY_BUDGET // 3 + 1  # three of them do not fit in one tick
-        carrier.payloads = [bytes([k]) * big for k in range(5)]
-        first = carrier.take()
-        assert [p[0] for p in first] == [0, 1] and [p[0] for p in carrier.take()] == [2, 3]
-        assert [p[0] for p in carrier.take()] == [4] and carrier.take() == [] and carrier.dropped == 0
-        carrier.payloads = [bytes([k]) * big for k in range(12)]  # a backlog beyond two budgets: the oldest go
-        assert len(carrier.take()) == 2 and carrier.dropped > 0
-        assert sum(map(len, carrier.payloads)) <= 2 * world.CARRY_BUDGET and carrier.payloads[-1][0] == 11
-        carrier.payloads, dropped = [b"x" * (world.CARRY_BUDGET + 1), b"y"], carrier.dropped  # no row message is that big
-        assert carrier.take() == [b"y"] and carrier.dropped == dropped + 1
+        box, membership = Inbox(), Membership(receiver)
+        subscribe_ticks_and_rows(cfg, receiver, box)  # what an agent process subscribes to
+        share = create_share(cfg, receiver, membership, "a0", np.zeros((1, N_STATES, 3)), None, {})
+        lockstep = Lockstep(box, membership, threading.Event(), 5.0, lag=share.lag)
+        carrier = world._RowCarrier(cfg, sender)
+        for key in (keys.tick(run), keys.carry(run)):
+            _wait_matched(sender, key)
+
+        def tick(t: int, **extra) -> dict:
+            sender.put(keys.tick(run), "tick", tick=t, episode=0, training=True, agents=members,
+                       distances=np.ones((n, 4)), inside=np.ones(n, bool), nearby=np.zeros(n, bool),
+                       poses=np.zeros((3, n)), **extra)
+            deadline = time.monotonic() + 10
+            while (message := lockstep.next_tick(share.apply)) is None:
+                assert time.monotonic() < deadline, f"tick {t} did not come"
+            lockstep.hold(message.get("carried", []), share.apply)
+            share.begin(message, lockstep)
+            return message
+
+        tick(4)
+        rng = np.random.default_rng(8)
+        own = rng.uniform(-bound, bound, (n, 3))  # agent k's own row of state 5 + k % 150 at tick 4
+        swept = rng.uniform(-bound, bound, (n, 3))  # each origin's row of state 4 (tick 4's sweep), of tick 3, all relay
+        carrier.payloads = [encode("q_rows", tick=4, agent=f"a{k}", states=np.array([5 + k % 150]), values=own[k:k + 1],
+                                   relay_origins=members[1:], relay_states=np.full(n - 1, 4), relay_values=swept[1:],
+                                   relay_ticks=np.full(n - 1, 3)) for k in range(1, n)]
+        total = sum(map(len, carrier.payloads))
+        carried = carrier.take()
+        assert sum(map(len, carried)) <= world.CARRY_BUDGET < total and carrier.payloads == []
+        message = tick(5, carried=carried)
+        share.wait_rows(lockstep, 5, acted=False)  # the barrier of the rows of tick 4: nothing is waited for
+        assert len(message["carried"]) == len(carried) < n - 1
+        assert share.skipped == 0 and lockstep.missed == 0 and receiver.stats()["rejected"] == {}
+        for k in range(1, n):
+            table = share.swarm.table_of(f"a{k}")
+            np.testing.assert_array_equal(table[[5 + k % 150, 4]], [own[k], swept[k]])
+        assert sender.stats()["out"]["q_rows"]["messages"] == n - 1 - len(carried)  # the rest went on `carry`
     finally:
-        bus.close()
+        receiver.close()
+        sender.close()
 
 
 def test_realtime_pipelined_coordinator_runs_carry_the_rows(tmp_path):

@@ -30,8 +30,10 @@ from qrts_swarm.bus.keys import ID_PATTERN, ROLES
 from qrts_swarm.core.state import N_ACTIONS, N_STATES  # 162 states, actions 0 right, 1 left, 2 straight
 
 SCHEMA_VERSION = 1
-MAX_PAYLOAD_BYTES = 1 << 20  # 1 MiB; a tick of 50 robots with in_range is ~6 KiB
-MAX_AGENTS = 1000
+MAX_PAYLOAD_BYTES = 1 << 20  # 1 MiB; a tick of 50 robots with in_range is ~6 KiB, of 256 ~80 KiB
+# Items of one list (ids, carried payloads) at most, a cap on a forged list's per-item checks: a robot takes ~64
+# bytes of a tick, a relayed row ~41 of a q_rows, a carried message 100 or more, so MAX_PAYLOAD_BYTES binds first
+MAX_AGENTS = MAX_PAYLOAD_BYTES // 16
 MAX_INT = 2**62
 Q_BOUND_SLACK = 1e-9  # relative: eqs. 1-2 keep |Q| <= |r|max/(1-gamma) exactly, up to rounding
 

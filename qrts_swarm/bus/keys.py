@@ -1,6 +1,7 @@
 """Every key expression of a run, all under `qrts/<run_id>/` (docs/bus.md lists each with its payload).
 
     keys.tick(run)                 qrts/<run>/tick              world -> all, one per tick
+    keys.carry(run)                qrts/<run>/tick/carry        world -> agents: carried rows a tick cannot hold
     keys.act(run, agent)           qrts/<run>/act/<agent>       agent -> world
     keys.q_rows(run, agent)        qrts/<run>/q/<agent>         agent -> coordinator/peers, one per learning phase per tick
     keys.qsw(run)                  qrts/<run>/qsw               coordinator -> agents, one per tick
@@ -60,6 +61,17 @@ def everything(run_id: str) -> str:
 
 def tick(run_id: str) -> str:
     return f"{root(run_id)}/tick"
+
+
+def carry(run_id: str) -> str:
+    """Row messages the world carries on unchanged, each on its own, when the next tick cannot hold them all."""
+    return f"{root(run_id)}/tick/carry"
+
+
+def tick_all(run_id: str) -> str:
+    """The tick and `carry` in one subscription (`**` matches `tick` itself): one callback thread gets them in the
+    world's order, so the rows it puts on `carry` before a tick are in before that tick."""
+    return f"{root(run_id)}/tick/**"
 
 
 def act(run_id: str, agent: str) -> str:
@@ -164,7 +176,7 @@ def fault_reply(run_id: str, request_id: str) -> str:
 
 @dataclass(frozen=True)
 class ParsedKey:
-    """What a concrete key names: the run, the channel (tick, act, q, q_table, q_view, qsw, qsw_table, alive,
+    """What a concrete key names: the run, the channel (tick, carry, act, q, q_table, q_view, qsw, qsw_table, alive,
     metrics, ctl, ctl_reply, fault, fault_reply), and the node id / role / request id it carries."""
 
     run_id: str
@@ -177,6 +189,7 @@ _PARSERS: tuple[tuple[re.Pattern[str], str], ...] = tuple(
     (re.compile(rf"^{PREFIX}/(?P<run>[A-Za-z0-9_-]{{1,64}})/{pattern}$"), channel)
     for pattern, channel in (
         (r"tick", "tick"),
+        (r"tick/carry", "carry"),
         (r"act/(?P<id>[A-Za-z0-9_-]{1,64})", "act"),
         (r"q/(?P<id>[A-Za-z0-9_-]{1,64})", "q"),
         (r"q/(?P<id>[A-Za-z0-9_-]{1,64})/table", "q_table"),

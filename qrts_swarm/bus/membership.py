@@ -53,6 +53,7 @@ class Membership:
         self._members: dict[tuple[str, str], Member] = {}  # latest record per (role, id)
         self._history: list[Member] = []  # every record, including the ones that left
         self._seen_live: set[tuple[str, str]] = set()  # touched by the subscriber: newer than any get reply
+        self._ids: dict[str, list[str]] = {}  # role -> its live ids, sorted; rebuilt after a change, not per call
         liveliness = bus.session.liveliness()
         selector = keys.alive_all(self.run_id)
         self._subscriber = liveliness.declare_subscriber(selector, self._on_sample, history=True)
@@ -67,7 +68,12 @@ class Membership:
                           key=lambda m: (m.role, m.node_id))
 
     def ids(self, role: str) -> list[str]:
-        return [m.node_id for m in self.current(role)]
+        """The live ids of `role`, sorted (a barrier asks every poll: the sort runs once per change of the roster)."""
+        with self._cond:
+            ids = self._ids.get(role)
+            if ids is None:
+                ids = self._ids[role] = sorted(m.node_id for m in self._members.values() if m.alive and m.role == role)
+            return list(ids)
 
     def history(self) -> list[Member]:
         """Every membership record in the order seen (a node that rejoins has two)."""
@@ -128,6 +134,7 @@ class Membership:
                 event = "left"
             else:
                 return
+            self._ids.pop(parsed.role, None)
             self._cond.notify_all()
         if self._on_change is not None:
             try:

@@ -243,7 +243,10 @@ class Bus:
 
     def put(self, key: str, kind: str, **fields: Any) -> bool:
         """Encode (validating) and publish; False if the fault hook dropped it."""
-        payload = encode(kind, **fields)
+        return self.put_payload(key, kind, encode(kind, **fields))
+
+    def put_payload(self, key: str, kind: str, payload: bytes) -> bool:
+        """Publish a `kind` payload as it was encoded (put's, or a row message the world carries on unchanged)."""
         fault = None if kind in _UNFAULTED_KINDS else self._fault_for("out", self.node_id)
         if self._drops(fault, "out"):
             return False
@@ -513,7 +516,7 @@ def _key_id(key: str) -> str | None:
     return None if parsed is None else parsed.node_id
 
 
-@functools.lru_cache(maxsize=1024)  # a node hears a few dozen keys, each on every tick; bounded against key floods
+@functools.lru_cache(maxsize=8192)  # a world hears two keys per agent (act, q) every tick; bounded against key floods
 def _parsed(key: str) -> keys.ParsedKey | None:
     try:
         return keys.parse(key)

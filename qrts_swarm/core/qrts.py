@@ -105,6 +105,8 @@ class MemberTables:
         self.ids: list[str] = []
         self.index: dict[str, int] = {}
         self.tables = np.zeros((capacity, N_STATES, N_ACTIONS))
+        # the tick each held row was made at, for newest-row-wins callers (-1: a start or whole table)
+        self.stamps = np.full((capacity, N_STATES), -1, dtype=np.int64)
         self.view = np.zeros((N_STATES, N_ACTIONS))
         self._dirty = np.zeros(N_STATES, dtype=bool)
         self.lock = threading.Lock()  # queries read view/tables from Zenoh's thread
@@ -113,8 +115,9 @@ class MemberTables:
         if member in self.index:
             return self.index[member]
         n = len(self.ids)
-        if n == self.tables.shape[0]:
+        if n == self.tables.shape[0]:  # doubling: n members cost O(n) copies in all
             self.tables = np.concatenate([self.tables, np.zeros_like(self.tables)])
+            self.stamps = np.concatenate([self.stamps, np.full_like(self.stamps, -1)])
         self.ids.append(member)
         self.index[member] = n
         if table is not None:
@@ -127,6 +130,11 @@ class MemberTables:
             i = self.add(member)  # first: add() may reallocate self.tables
             self.tables[i, states] = values
             self._dirty[states] = True
+
+    def put_rows(self, members: np.ndarray, states: np.ndarray, values: np.ndarray) -> None:
+        """set_rows for rows of several members at once: members (K,) indices of members already added."""
+        self.tables[members, states] = values
+        self._dirty[states] = True
 
     def set_table(self, member: str, table: np.ndarray) -> None:
         """Replace a member's whole table (a re-sync or a rebuild); every row is recomputed at the next refresh."""
@@ -148,3 +156,7 @@ class MemberTables:
 
     def members(self) -> np.ndarray:
         return self.tables[:len(self.ids)]
+
+    def held_stamps(self) -> np.ndarray:
+        """(members, S) the stamps of the rows held, aligned with members()."""
+        return self.stamps[:len(self.ids)]

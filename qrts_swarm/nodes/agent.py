@@ -31,7 +31,7 @@ from qrts_swarm.engine import rundir
 from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S, Lockstep, WorldStarts
 from qrts_swarm.nodes.run_config import agent_index, fetch_config, run_q_bound
 from qrts_swarm.nodes.runtime import CHECKPOINT_EVERY, NodeRuntime, table_digest
-from qrts_swarm.nodes.sharing import NO_ROWS, create_share, subscribe_rows
+from qrts_swarm.nodes.sharing import NO_ROWS, create_share, subscribe_ticks_and_rows
 
 log = logging.getLogger("qrts_swarm.nodes.agent")
 START_WAIT_S = 10.0  # for the world's / coordinator's token before the warm-start queries (then go on anyway)
@@ -59,8 +59,7 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
             return 0
         bus.q_bound = run_q_bound(cfg)
         box = Inbox()
-        bus.subscribe(keys.tick(run_id), "tick", box)
-        subscribe_rows(cfg, bus, box)
+        subscribe_ticks_and_rows(cfg, bus, box)
         if cfg.aggregation == "coordinator":
             membership.wait_for("coordinator", 1, timeout=START_WAIT_S)
         q_init, source, table_tick, q_swarm, peers = _warm_start(bus, cfg, agent_id, out)

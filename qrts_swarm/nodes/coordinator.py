@@ -63,9 +63,21 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
         row_ticks: dict[str, np.ndarray] = {}  # agent -> the tick of each row held (-1: a whole table's)
         links = LinkModel(cfg.links, cfg.seed)
         delay = cfg.links.delay
+        heard: dict[int, dict[str, bool]] = {}  # tick -> whether each listed agent's rows of it get through (a memo)
 
         def delivered(agent: str, tick: int) -> bool:
-            return links.lossless or bool(links.delivered(agent_index(agent), COORDINATOR, "q_rows", tick)[0])
+            if links.lossless:
+                return True
+            known = heard.get(tick, {}).get(agent)
+            if known is None:  # a tick not listed (a late row): asked singly
+                known = bool(links.delivered(agent_index(agent), COORDINATOR, "q_rows", tick)[0])
+            return known
+
+        def hear(tick: int, agents: list[str]) -> None:
+            """Every listed agent's link of `tick` in one call: a message costs a look-up, not a link-model call."""
+            if not links.lossless and agents:
+                senders = np.fromiter((agent_index(a) for a in agents), dtype=np.int64, count=len(agents))
+                heard[tick] = dict(zip(agents, links.delivered(senders, COORDINATOR, "q_rows", tick).tolist()))
 
         def apply(rows: dict, on_time: bool) -> bool:  # a late row still counts, unless a newer one is in
             agent = rows["agent"]
@@ -108,7 +120,9 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
                 continue
             t = message["tick"]
             listed[t] = message["agents"]
+            hear(t, message["agents"])
             listed.pop(t - delay - 1, None)
+            heard.pop(t - delay - 1, None)  # a pure function's memo: a later row of that tick is asked singly
             sent = t - delay
             waiting = {a for a in listed.get(sent, []) if delivered(a, sent)}
             _start_tick(bus, swarm, lockstep, message, apply, sent, waiting, restored if first_tick else None, row_ticks)

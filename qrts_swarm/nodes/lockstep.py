@@ -132,11 +132,10 @@ class Lockstep:
             return
         self.kept[key] = message
 
-    def _overtaken(self, waiting: set[str], tick: int) -> bool:
-        """True if every sender still awaited at `tick` has a later message kept: one publisher's messages
-        arrive in order, so the awaited one was lost (the staleness barrier stops waiting for it)."""
-        later = {sender(m) for (_, _, t), m in self.kept.items() if t > tick}
-        return waiting <= later
+    def _later(self, tick: int) -> set[str]:
+        """The senders of a kept message newer than `tick`: one publisher's messages arrive in order, so a sender
+        awaited at `tick` with a later one kept lost the awaited one (the staleness barrier stops waiting for it)."""
+        return {sender(m) for (_, _, t), m in self.kept.items() if t > tick}
 
     def apply_kept(self, upto: int, apply: Apply, waiting: set[str] | None = None) -> None:
         """Apply the kept messages of ticks <= `upto` in arrival order; those of tick `upto` tick their sender
@@ -162,6 +161,7 @@ class Lockstep:
         (staleness: a row already K ticks old is not waited for long)."""
         deadline = time.monotonic() + (self.deadline_s if grace_s is None else grace_s)
         next_check = time.monotonic() + POLL_S
+        later = self._later(tick) if grace_s is not None else set()  # kept only grows while waiting: added to below
         while waiting and not self.stop.is_set():
             now = time.monotonic()
             if until is not None and now >= until:
@@ -169,7 +169,9 @@ class Lockstep:
             item = self.box.get(POLL_S if until is None else max(0.0, min(POLL_S, until - now)))
             if item is not None and self._moved_on(item[1], tick, waiting, apply, slack):
                 return self._missing(waiting)
-            if grace_s is not None and waiting and self._overtaken(waiting, tick):
+            if grace_s is not None and item is not None and self._kept_later(item[1], tick):
+                later.add(sender(item[1]))
+            if grace_s is not None and waiting and waiting <= later:
                 return self._missing(waiting)
             if item is None or time.monotonic() >= next_check:  # on a timer too: a flood must not hide the deadline
                 next_check = time.monotonic() + POLL_S
@@ -182,6 +184,11 @@ class Lockstep:
                                     self.deadline_s)
                     return self._missing(waiting)
         return waiting
+
+    def _kept_later(self, message: Message, tick: int) -> bool:
+        """Whether `message`, just taken at the barrier of `tick`, is a row message of a later tick now kept."""
+        return message["kind"] != "tick" and message["tick"] > tick and \
+            self.kept.get((message["kind"], sender(message), message["tick"])) is message
 
     def _moved_on(self, message: Message, tick: int, waiting: set[str], apply: Apply, slack: int) -> bool:
         """Take one message at the barrier of `tick`; True if it says the world moved on without us."""

@@ -1,6 +1,6 @@
 """How an agent process keeps its swarm view Q_sw: one small object per aggregation mode.
 
-    subscribe_rows(cfg, bus, box)     # before the warm start: no row published after it is missed
+    subscribe_ticks_and_rows(cfg, bus, box)   # before the warm start: no row published after it is missed
     share = create_share(cfg, bus, membership, agent_id, learners.q_local, q_swarm, peers)
     share.begin(tick_message, lockstep)    # this tick's members; rows of earlier ticks kept aside
     share.send_own(t, states)              # `q_rows` t: the rows eq. 2 changed (always one message)
@@ -15,7 +15,8 @@ and state is kept). independent: Q' = Q_i, plain Q-learning, nothing to wait for
 The link model (core/links.py) is the in-process engine's (engine/swarm_views.py): a row message it
 drops is ignored when it arrives and never waited for, and rows of tick u are used at tick u + lag.
 With links.staleness K > 0 the rows of tick t come carried inside the world's tick t + 1 (`carries_rows`:
-no delivery per row message and agent); a row the world did not have then is decided without, applied when
+no delivery per row message and agent; those the tick cannot hold come on `carry` just before it, through the
+same subscription); a row the world did not have then is decided without, applied when
 it comes, and its sender's table re-fetched K ticks later. Missed row messages are
 otherwise re-fetched by query at most once per RESYNC_EVERY_S, so a fault-free lockstep run is unchanged.
 """
@@ -122,9 +123,21 @@ class CoordinatorShare(_Share):
             lockstep.unheard.clear()
 
 
+class _TickPeers:
+    """One tick's members as this agent saw them: where each stands in the list, this agent's in_range row,
+    and (computed once, when first asked) which of their row messages the link model delivers to it, so
+    a message costs dictionary look-ups, not a scan of the member list or a link-model call of its own."""
+
+    def __init__(self, members: list[str], row: np.ndarray | None):
+        self.members, self.row = members, row
+        self.position = {member: i for i, member in enumerate(members)}
+        self.delivered: np.ndarray | None = None
+
+
 class PeerShare(_Share):
     """The view is eq. 3 over the rows heard of every agent's table (and this agent's own); `relay`: the
-    messages also forward rows heard of others, and the newest row per (origin, state) is kept."""
+    messages also forward rows heard of others, and the newest row per (origin, state) is kept
+    (`swarm.stamps`: the origin tick of each row held, -1 for a start table)."""
 
     def __init__(self, cfg: Config, bus: Bus, membership: Membership, agent_id: str, q_own: np.ndarray,
                  peers: dict[str, np.ndarray]):
@@ -135,21 +148,22 @@ class PeerShare(_Share):
             self.swarm.add(peer, table)
         self.swarm.add(agent_id, q_own)
         self.view = self.swarm.view
-        self.ticks: dict[str, np.ndarray] = {}  # origin -> the origin tick of each row held (-1: start table)
-        self.members: list[str] = []
-        self.at_tick: dict[int, tuple[list[str], np.ndarray | None]] = {}  # tick -> (members, my in_range row)
-        self.accepted: dict[tuple[str, int], None] = {}  # (origin, state) applied since the last send (relay)
+        self.listed: dict[str, int] = {}  # this tick's members (their positions in its list)
+        self.at_tick: dict[int, _TickPeers] = {}
+        self.accepted: dict[tuple[int, int], None] = {}  # (member index, state) applied since the last send (relay)
         self.world_restarts = 0
 
     def begin(self, message: dict[str, Any], lockstep: Lockstep) -> None:
         if lockstep.restarts != self.world_restarts:  # ticks replay from the world's snapshot: newer rows may
             self.world_restarts = lockstep.restarts   # carry smaller ticks, so every held row may be replaced
-            self.ticks.clear()
+            self.swarm.stamps[:] = -1
             self.at_tick.clear()
             self.accepted.clear()
-        t, self.members = message["tick"], message["agents"]
-        row = message["in_range"][self.members.index(self.agent_id)] if "in_range" in message else None
-        self.at_tick[t] = (self.members, row)
+        t = message["tick"]
+        peers = _TickPeers(message["agents"], None)
+        if "in_range" in message:
+            peers.row = message["in_range"][peers.position[self.agent_id]]
+        self.at_tick[t], self.listed = peers, peers.position
         for old in [u for u in self.at_tick if u < t - self.lag - KEEP_AHEAD]:
             del self.at_tick[old]
         super().begin(message, lockstep)
@@ -157,40 +171,44 @@ class PeerShare(_Share):
 
     def _heard(self, sender: str, tick: int) -> bool:
         """Whether the link model delivers `sender`'s message of `tick` to this agent (range, loss, partitions)."""
-        members, row = self.at_tick.get(tick, (None, None))
-        if members is None or sender not in members:
-            return members is None and self.links.lossless  # a tick before this agent's first: p2p as it was
-        if row is not None and not row[members.index(sender)]:
+        peers = self.at_tick.get(tick)
+        if peers is None:
+            return self.links.lossless  # a tick before this agent's first: p2p as it was
+        i = peers.position.get(sender)
+        if i is None or (peers.row is not None and not peers.row[i]):
             return False
-        return self.links.lossless or bool(self.links.delivered(agent_index(sender), self.me, "q_rows", tick)[0])
+        if self.links.lossless:
+            return True
+        if peers.delivered is None:  # every member's link at once: one call per tick, not one per message
+            senders = np.fromiter((agent_index(m) for m in peers.members), dtype=np.int64, count=len(peers.members))
+            peers.delivered = self.links.delivered(senders, self.me, "q_rows", tick)
+        return bool(peers.delivered[i])
 
-    def _origin_ticks(self, origin: str) -> np.ndarray:
-        if origin not in self.ticks:
-            self.ticks[origin] = np.full(N_STATES, -1, dtype=np.int64)
-        return self.ticks[origin]
-
-    def _take(self, origin: str, states: np.ndarray, values: np.ndarray, origin_ticks: np.ndarray) -> None:
-        """Rows of `origin`'s table, each kept only if newer than the one held."""
-        held = self._origin_ticks(origin)
-        newer = origin_ticks > held[states]
+    def _take(self, origins: np.ndarray, states: np.ndarray, values: np.ndarray, origin_ticks: np.ndarray) -> None:
+        """Rows of the tables of `origins` (member indices, one per row), each kept only if newer than the one held."""
+        stamps = self.swarm.stamps
+        newer = origin_ticks > stamps[origins, states]
         if newer.any():
-            states, origin_ticks = states[newer], origin_ticks[newer]
-            held[states] = origin_ticks
-            self.swarm.set_rows(origin, states, values[newer])
+            origins, states, origin_ticks = origins[newer], states[newer], origin_ticks[newer]
+            stamps[origins, states] = origin_ticks
+            self.swarm.put_rows(origins, states, values[newer])
             if self.relay:
-                self.accepted.update(((origin, int(s)), None) for s in states)
+                self.accepted.update((key, None) for key in zip(origins.tolist(), states.tolist()))
 
     def apply(self, message: dict[str, Any], on_time: bool) -> bool:
         sender, tick = message["agent"], message["tick"]
         if sender == self.agent_id or not self._heard(sender, tick):
             return True  # heard (it ticks the sender off), not used
-        if not from_member(self.bus, self.membership, sender, self.members, self.swarm.index):
+        if not from_member(self.bus, self.membership, sender, self.swarm.index, self.listed):
             return False
         relayed = [name in message for name in RELAY_FIELDS]
         if any(relayed) and not all(relayed):
             self.bus.reject("missing_field", f"q_rows from {sender!r}: relay fields come all four or none")
             return False
-        self._take(sender, message["states"], message["values"], np.full(message["states"].size, tick))
+        states = message["states"]
+        if states.size:  # a member whose rows come first joins here (it holds no rows: every row is newer)
+            sender_rows = np.full(states.size, self.swarm.add(sender))
+            self._take(sender_rows, states, message["values"], np.full(states.size, tick))
         if all(relayed) and self.relay:
             self._take_relayed(sender, message)
         return True
@@ -200,34 +218,39 @@ class PeerShare(_Share):
         if ticks.size and ticks.max() > message["tick"]:
             self.bus.reject("future_tick", f"q_rows from {sender!r} relays a row newer than its own tick")
             return
-        by_origin: dict[str, list[int]] = {}
-        for k, origin in enumerate(origins):
-            by_origin.setdefault(origin, []).append(k)
-        for origin, rows in by_origin.items():
-            if origin == self.agent_id:
-                continue  # this agent's own rows are never overwritten
-            if origin not in self.swarm.index and origin not in self.members:
-                self.bus.reject("unknown_sender", f"q_rows from {sender!r} relays rows of {origin!r}, not a member")
-                continue
-            rows = np.asarray(rows)
-            self._take(origin, message["relay_states"][rows], message["relay_values"][rows], ticks[rows])
+        index = self.swarm.index
+        rows = np.fromiter((index.get(origin, -1) for origin in origins), dtype=np.int64, count=len(origins))
+        unknown = np.flatnonzero(rows < 0)
+        if unknown.size:  # origins this agent holds nothing of: listed ones join (in order), others are refused
+            for origin in dict.fromkeys(origins[k] for k in unknown):
+                if origin in self.listed:
+                    self.swarm.add(origin)
+                else:
+                    self.bus.reject("unknown_sender", f"q_rows from {sender!r} relays rows of {origin!r}, not a member")
+            rows[unknown] = [index.get(origins[k], -1) for k in unknown]
+        kept = (rows >= 0) & (rows != index[self.agent_id])  # this agent's own rows are never overwritten
+        self._take(rows[kept], message["relay_states"][kept], message["relay_values"][kept], ticks[kept])
 
     def send_own(self, tick: int, states: np.ndarray) -> None:
         self.swarm.set_rows(self.agent_id, states, self.q_own[states])
-        self._origin_ticks(self.agent_id)[states] = tick
+        self.swarm.stamps[self.swarm.index[self.agent_id], states] = tick
         if not self.relay:
             return super().send_own(tick, states)
         sweep = tick % N_STATES  # every origin's row of one state in turn (engine/swarm_views.PeerViews._sweep)
-        rows = list(self.accepted) + [(o, sweep) for o, held in self.ticks.items() if held[sweep] >= 0]
+        held = np.flatnonzero(self.swarm.held_stamps()[:, sweep] >= 0)
+        accepted = np.array(list(self.accepted), dtype=np.int64).reshape(-1, 2)
         self.accepted.clear()
-        index = self.swarm.index
+        origins = np.concatenate((accepted[:, 0], held))
+        relay_states = np.concatenate((accepted[:, 1], np.full(held.size, sweep)))
+        ids = self.swarm.ids
         self.bus.put(self.rows_key, "q_rows", tick=tick, agent=self.agent_id, states=states, values=self.q_own[states],
-                     relay_origins=[o for o, _ in rows], relay_states=np.array([s for _, s in rows], dtype=np.int64),
-                     relay_values=self.swarm.tables[[index[o] for o, _ in rows], [s for _, s in rows]].reshape(-1, 3),
-                     relay_ticks=np.array([self.ticks[o][s] for o, s in rows], dtype=np.int64))
+                     relay_origins=[ids[o] for o in origins.tolist()], relay_states=relay_states,
+                     relay_values=self.swarm.tables[origins, relay_states],
+                     relay_ticks=self.swarm.stamps[origins, relay_states])
 
     def wait_rows(self, lockstep: Lockstep, tick: int, acted: bool) -> None:
-        members, _ = self.at_tick.get(tick - self.lag, ([], None))
+        peers = self.at_tick.get(tick - self.lag)
+        members = peers.members if peers is not None else []
         waiting = {peer for peer in members if peer != self.agent_id and self._heard(peer, tick - self.lag)}
         self._barrier(lockstep, tick, waiting, "agent", acted)
         self.swarm.refresh()
@@ -240,7 +263,8 @@ class PeerShare(_Share):
         for _, m in self.bus.get(keys.q_table_all(self.bus.run_id), "table", timeout=0.5):
             if m["owner"] in lockstep.unheard:
                 self.swarm.set_table(m["owner"], m["q"])
-                self._origin_ticks(m["owner"])[:] = m["tick"] - 1  # its rows up to then: older relayed ones lose
+                # its rows up to then: older relayed ones lose
+                self.swarm.stamps[self.swarm.index[m["owner"]]] = m["tick"] - 1
                 lockstep.unheard.discard(m["owner"])
         self.swarm.refresh()
 
@@ -263,11 +287,15 @@ def carries_rows(cfg: Config) -> bool:
     return cfg.links.staleness >= 1 and cfg.aggregation != "independent"
 
 
-def subscribe_rows(cfg: Config, bus: Bus, box: Inbox) -> None:
-    """The row messages an agent listens to, into its inbox (independent, or carried by the world: none)."""
+def subscribe_ticks_and_rows(cfg: Config, bus: Bus, box: Inbox) -> None:
+    """The ticks and the row messages an agent listens to, into its inbox (independent: the ticks alone). Carried by
+    the world: the ticks and the rows it puts on `carry` before one, in one subscription, so in the world's order."""
     mode = cfg.aggregation
     if carries_rows(cfg):
+        carried = "qsw_rows" if mode == "coordinator" else "q_rows"
+        bus.subscribe(keys.tick_all(bus.run_id), {"tick": "tick", "carry": carried}, box)
         return
+    bus.subscribe(keys.tick(bus.run_id), "tick", box)
     if mode == "coordinator":
         bus.subscribe(keys.qsw(bus.run_id), "qsw_rows", box)
     elif mode in ("p2p", "relay"):

@@ -253,16 +253,20 @@ class _RowCarrier:
     """staleness >= 1 (nodes/sharing.carries_rows): the row messages of tick t, as their senders published them,
     go to the agents inside tick t + 1. p2p: every member's `q_rows`, taken through the acts' subscription,
     so once an agent's act of tick t is in, its rows of tick t are too (or were lost): no wait. Coordinator:
-    its `qsw_rows`, waited for after the acts at most STALE_GRACE_S. A row not in by then rides a later tick."""
+    its `qsw_rows`, waited for after the acts at most STALE_GRACE_S. A row not in by then rides a later tick.
+    What one tick cannot hold goes on `carry` just before it (take), so no row of tick t misses tick t + 1."""
 
     def __init__(self, cfg: Config, bus: Bus):
         self.coordinator = cfg.aggregation == "coordinator"
+        self.bus, self.kind = bus, "qsw_rows" if self.coordinator else "q_rows"
         self.box = Inbox()
         if self.coordinator:
             bus.subscribe(keys.qsw(bus.run_id), "qsw_rows", self.box, keep_payload=True)
+        self.carry_key = keys.carry(bus.run_id)
+        bus.publisher(self.carry_key)  # declared like the tick's, so the two keep the order they are put in
         self.barrier: Lockstep | None = None
         self.payloads: list[bytes] = []
-        self.dropped = 0  # payloads left out for want of room (never, below ~500 KB of rows a tick)
+        self.dropped = 0  # payloads left out: a tick too big with them for a message (_put_tick)
 
     def sorter(self, acts: Inbox):
         """The handler of the p2p world's one subscription (acts and rows only): acts to `acts`, rows here."""
@@ -289,19 +293,16 @@ class _RowCarrier:
         return True
 
     def take(self) -> list[bytes]:
-        """The payloads taken since the last call (the next tick's `carried`), at most CARRY_BUDGET bytes of
-        them: the rest ride the tick after (a tick must stay under the codec's MAX_PAYLOAD_BYTES)."""
-        fitting = [payload for payload in self.payloads if len(payload) <= CARRY_BUDGET]  # a row message that big
-        self.dropped += len(self.payloads) - len(fitting)                               # is no sender of ours
+        """The payloads taken since the last call: as many as CARRY_BUDGET bytes (and the codec's count) hold ride the
+        next tick (its `carried`: a tick must stay under MAX_PAYLOAD_BYTES); the rest are put now on `carry`, each as
+        it came, so they reach the agents before that tick does (keys.tick_all: one subscription, the world's order)."""
         size = count = 0
-        for payload in fitting:
+        for payload in self.payloads:
             if size + len(payload) > CARRY_BUDGET or count == MAX_AGENTS:  # the codec's bounds of `carried`
                 break
             size, count = size + len(payload), count + 1
-        taken, rest = fitting[:count], fitting[count:]
-        backlog = sum(map(len, rest))
-        while backlog > 2 * CARRY_BUDGET:  # a backlog that never drains: the oldest go (their tables are re-fetched)
-            backlog -= len(rest.pop(0))
-            self.dropped += 1
-        self.payloads = rest
+        taken, rest = self.payloads[:count], self.payloads[count:]
+        for payload in rest:  # a relay swarm's rows grow as agents squared: past ~80 agents they outgrow one tick
+            self.bus.put_payload(self.carry_key, self.kind, payload)
+        self.payloads = []
         return taken
