@@ -259,7 +259,12 @@ for _op, _what in SIGNALS:
               help="Comma-separated roles whose nodes the faults hit.")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as one JSON object.")
 def chaos(run, duration, seed, kinds, roles, as_json, session_options) -> None:
-    """A random (seeded) schedule of faults, each held and healed; a report of what it cost."""
+    """A random (seeded) schedule of faults, each held and healed; a report of what it cost.
+
+    Exit 1 (after the report, with one line on stderr) when knowledge was lost, the swarm stopped ticking,
+    a node or the router did not come back, or a fault could not be applied or healed: see the report's
+    `verdict`.
+    """
     from qrts_swarm.ops.live.faults import report_json
 
     chosen = tuple(k for k in kinds.split(",") if k)
@@ -273,9 +278,12 @@ def chaos(run, duration, seed, kinds, roles, as_json, session_options) -> None:
         report = _ops_call(lambda: faults.chaos(duration, seed, kinds=chosen, roles=hit))
     if as_json:
         click.echo(report_json(report))
-        return
-    for event in report["faults"]:
-        click.echo(f"{event['at_s']:>7.2f}s {event['kind']:<9} {json.dumps({k: v for k, v in event.items() if k not in ('kind', 'at_s')})}")
-    for key in ("faults_applied", "roles_hit", "longest_stall_s", "recovery_s_median", "recovery_s_max",
-                "published_updates", "knowledge_lost_rows", "agreement"):
-        click.echo(f"{key:>20}: {report[key]}")
+    else:
+        for event in report["faults"]:
+            click.echo(f"{event['at_s']:>7.2f}s {event['kind']:<9} {json.dumps({k: v for k, v in event.items() if k not in ('kind', 'at_s')})}")
+        for key in ("faults_applied", "roles_hit", "longest_stall_s", "stopped", "stopped_at_tick", "recovery_s_median",
+                    "recovery_s_max", "unrecovered_faults", "late_heals", "published_updates", "knowledge_lost_rows",
+                    "agreement"):
+            click.echo(f"{key:>20}: {report[key]}")
+    if not report["verdict"]["ok"]:
+        fail("chaos: " + "; ".join(" ".join(p["detail"].split()) for p in report["verdict"]["problems"]), 1)  # one line

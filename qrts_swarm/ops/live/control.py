@@ -9,6 +9,8 @@
 A directive is a `ctl` message on `ctl/req/launcher`; the launcher answers on `ctl/reply/<request_id>`.
 The request is re-sent (same request_id; the launcher answers a repeat from its cache) until a reply
 comes, because a reply can be published before this client's subscription has reached the launcher.
+The reply travels through the router like everything else: a directive that stops or kills the router
+is answered only once the router carries traffic again (`Pending` waits for that without blocking).
 """
 
 from __future__ import annotations
@@ -80,22 +82,49 @@ def new_request_id() -> str:
     return f"r{int(time.time() * 1000)}-{secrets.token_hex(4)}"
 
 
+class Pending:
+    """One ctl directive in flight: sent at once, re-sent (same request_id) every RESEND_EVERY_S while `wait`
+    polls, until its reply comes; `answered_at` is the time.monotonic() the reply arrived at (None before)."""
+
+    def __init__(self, bus: Bus, op: str, args: dict[str, Any] | None = None, *, target: str = keys.LAUNCHER_ID):
+        self.bus, self.op, self.args, self.target = bus, op, dict(args or {}), target
+        self.request_id = new_request_id()
+        self.answered_at: float | None = None
+        self._reply: dict[str, Any] | None = None
+        self._replies = Inbox()
+        bus.subscribe(keys.ctl_reply(bus.run_id, self.request_id), "reply",
+                      lambda _k, m: self._replies(time.monotonic(), m))  # stamped on arrival, not when polled
+        self._send()
+
+    def _send(self) -> None:
+        self.bus.put(keys.ctl(self.bus.run_id, self.target), "ctl", op=self.op, target=self.target, args=self.args,
+                     request_id=self.request_id)
+        self._sent_at = time.monotonic()
+
+    def wait(self, timeout: float) -> dict[str, Any] | None:
+        """The reply's result if it comes within `timeout` seconds (0: only look), else None; OpsError if refused."""
+        deadline = time.monotonic() + timeout
+        while self._reply is None:
+            if time.monotonic() - self._sent_at >= RESEND_EVERY_S:
+                self._send()
+            item = self._replies.get(max(0.0, min(deadline, self._sent_at + RESEND_EVERY_S) - time.monotonic()))
+            if item is not None:
+                self.answered_at, self._reply = item
+            elif time.monotonic() >= deadline:
+                return None
+        if not self._reply["ok"]:
+            raise OpsError(f"{self.op}: {self._reply.get('error', 'refused')}")
+        return dict(self._reply.get("result") or {})
+
+
 def request(bus: Bus, op: str, args: dict[str, Any] | None = None, *, target: str = keys.LAUNCHER_ID,
             timeout: float = REQUEST_TIMEOUT_S) -> dict[str, Any]:
     """Send one ctl directive to `target` and return the reply's result; OpsError if refused or unanswered."""
-    request_id = new_request_id()
-    replies = bus.inbox(keys.ctl_reply(bus.run_id, request_id), "reply")
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        bus.put(keys.ctl(bus.run_id, target), "ctl", op=op, target=target, args=args or {}, request_id=request_id)
-        item = replies.get(min(RESEND_EVERY_S, max(0.0, deadline - time.monotonic())))
-        if item is not None:
-            reply = item[1]
-            if not reply["ok"]:
-                raise OpsError(f"{op}: {reply.get('error', 'refused')}")
-            return dict(reply.get("result") or {})
-    raise OpsError(f"{op}: no answer from {target} of run {bus.run_id} within {timeout:.0f} s "
-                   f"(is `qrts-swarm run` still running? check --connect)")
+    result = Pending(bus, op, args, target=target).wait(timeout)
+    if result is None:
+        raise OpsError(f"{op}: no answer from {target} of run {bus.run_id} within {timeout:.0f} s "
+                       f"(is `qrts-swarm run` still running? check --connect)")
+    return result
 
 
 @dataclass
@@ -136,11 +165,17 @@ class Control:
         """SIGSTOP one node (it hangs; its token goes after one lease); `for_s`: the launcher sends SIGCONT
         itself after that long (the only way to stop the router, which carries the `cont`)."""
         args = {"id": node_id, **({"for_s": float(for_s)} if for_s is not None else {})}
-        return request(self.bus, "stop", args, timeout=self.timeout)
+        # a stopped router carries the reply only after the launcher's SIGCONT: wait that long as well
+        return request(self.bus, "stop", args, timeout=self.timeout + (float(for_s) if for_s is not None else 0.0))
 
     def cont(self, node_id: str) -> dict[str, Any]:
         """SIGCONT a stopped node."""
         return request(self.bus, "cont", {"id": node_id}, timeout=self.timeout)
+
+    def begin(self, op: str, args: dict[str, Any] | None = None) -> Pending:
+        """Send a directive without waiting for its reply (`Pending.wait` polls it): e.g. a stop of the router,
+        whose reply can only come once the router runs again."""
+        return Pending(self.bus, op, args)
 
     def close(self) -> None:
         self.bus.close()

@@ -16,12 +16,32 @@ nodes live when it is sent: a node started later starts without faults (send it 
 real signals sent by the launcher (ops.live.control). The launcher records every directive in
 summary.json "faults".
 
-Chaos report (`chaos`), figures defined:
-- longest_stall_s: the largest gap between two consecutive `tick` messages seen during the chaos.
-- recovery_s (per fault): from the fault's end (heal / SIGCONT / respawn) to the first moment the
-  world's tick rate over RECOVERY_WINDOW_S is back to half its rate before the chaos.
+Chaos report (`chaos`), figures defined. Every fault has a planned end (its start + its hold); the
+observation of the tick stream runs from 1.5 s before the chaos (the rate before) through the faults, the
+final heal and SETTLE_S, and on (up to RESTART_TIMEOUT_S) while a node live at the start is missing or no
+tick came in the last TICKING_S.
+- faults: per event its times in s from the chaos start: at_s, planned_end_s, ended_s (when its end was
+  done: heal / SIGCONT / respawn answered; for the router, end_seen_by "process": when its process on
+  this host was seen running again, or "traffic": when a tick or the directive's reply first came
+  through it; null if never) and late_s (ended - planned); for the router also seen_back_s, when this
+  session saw traffic through it again (its own link reconnects later; the next fault waits for it).
+  The router can carry no directive while
+  stopped: the launcher sends its SIGCONT after the hold (`stop --for`); a router still stopped
+  HEAL_GRACE_S after the planned end is continued by this tool itself (SIGCONT when it runs on this
+  host, and a `cont` through the launcher) every RESEND_EVERY_S, counted in heal_retries. late_heals:
+  the faults that ended more than LATE_S late, or never.
+- longest_stall_s: the largest gap in the tick stream over the whole observation, between two
+  consecutive `tick` messages or from the last one to the end of the observation (longest_stall_open);
+  longest_stall_at_s: where it began.
+- stopped: no tick in the last STOPPED_S of the observation, every fault healed; stopped_at_tick and
+  stopped_at_s: the last tick seen and when.
+- recovery_s (per fault): from its PLANNED end (the earliest it could end, so never shorter than the
+  truth) to the first moment the world's tick rate over RECOVERY_WINDOW_S is back to half its rate before
+  the chaos; null (and recovered false, listed in unrecovered_faults) if that never happened in the
+  observation. recovery_s_median / _max count such a fault as endless: null where that decides them.
 - knowledge_lost_rows: after healing and SETTLE_S, with the world stopped for SETTLE_IN_FLIGHT_S (no
-  row in flight): the set of (agent, state, action, tick) updates that did not reach the swarm table.
+  row in flight; a swarm that stopped by itself is left as it is): the set of (agent, state, action,
+  tick) updates that did not reach the swarm table.
   Coordinator mode: entries of the coordinator's copy of an agent's table (`qsw/member/<id>`) equal to
   neither the agent's newest published row (its table at the chaos start, then every `q/<agent>`
   message seen) nor its current table (`q/<agent>/table`: a newer row the observer missed). p2p and
@@ -29,6 +49,13 @@ Chaos report (`chaos`), figures defined:
   agent's current table (the update eq. 3 takes there is the one that did not arrive; a view holding
   MORE, e.g. a restarted peer's rows it lost itself, is not counted, so a missed update that only
   lowered the winning value is not seen either). Its size; the first 20 in `knowledge_lost`.
+- agreement (at agreement_tick): the monitor's, after the settle.
+- verdict: {ok, problems}, a problem each (reason, detail, and its node or tick): knowledge_lost,
+  stopped, not_back (a node live at the start that is not at the end, with the error of its respawn or
+  SIGCONT if one failed; or the router when the launcher does not answer through it), fault_failed (a
+  fault that could not be applied, a router not back or carrying no traffic within RESTART_TIMEOUT_S,
+  no live agent left for as long (the chaos ends there), the final heal or the knowledge check
+  refused). `fault chaos` exits 1 then.
 Roles, hit in turn (a seeded order each round): agents (drop, delay, partition, stop, kill), the world
 and the coordinator (partition alone against every other node, stop, kill then spawn), the router
 (stop, kill: the launcher continues or restarts it itself).
@@ -36,18 +63,22 @@ and the coordinator (partition alone against every other node, stop, kill then s
 
 from __future__ import annotations
 
+import bisect
 import json
+import os
 import random
+import signal
+import socket
 import threading
 import time
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from qrts_swarm.bus import Inbox, keys
 from qrts_swarm.core.qrts import swarm_aggregate
 from qrts_swarm.core.state import N_STATES
-from qrts_swarm.ops.live.control import RESEND_EVERY_S, Control, OpsError, new_request_id
+from qrts_swarm.ops.live.control import RESEND_EVERY_S, Control, OpsError, Pending, new_request_id, request
 from qrts_swarm.ops.live.monitor import Monitor
 
 REPLY_TIMEOUT_S = 3.0
@@ -59,7 +90,11 @@ ROLE_KINDS = {"agent": CHAOS_KINDS, "world": ("partition", "stop", "kill"), "coo
               "router": ("stop", "kill")}  # the router applies no directives: it is only signalled
 NODE_ROLES = ("world", "agent", "coordinator")  # the roles that apply fault directives
 SETTLE_IN_FLIGHT_S = 1.0  # the world stopped: rows still travelling arrive within this
-RESTART_TIMEOUT_S = 20.0  # a killed router is back (the launcher restarts it) and the world ticks again
+RESTART_TIMEOUT_S = 20.0  # how long a router, a node or the tick stream is waited for to come back before it is reported
+TICKING_S = 1.0  # after the settle, a tick this recent says the swarm ticks (else it is waited for)
+STOPPED_S = 5.0  # no tick for this long at the end of the observation, every fault healed: the swarm stopped
+HEAL_GRACE_S = 1.0  # a router still stopped (or unseen) this long after its planned end is continued from here
+LATE_S = 0.5  # a fault ended more than this after its planned end is listed in `late_heals`
 
 
 class Faults(Control):
@@ -143,7 +178,7 @@ class Faults(Control):
               gap_s: tuple[float, float] = (0.5, 1.5), kinds: tuple[str, ...] = CHAOS_KINDS,
               roles: tuple[str, ...] = CHAOS_ROLES) -> dict[str, Any]:
         """A random schedule of faults (seeded) on nodes of `roles` for `duration_s`, each held then healed;
-        the report of the module docstring."""
+        the report of the module docstring (its `verdict` says whether the swarm came through)."""
         usable = [r for r in roles if r in ROLE_KINDS and set(ROLE_KINDS[r]) & set(kinds)]
         if not usable:
             raise OpsError(f"chaos: no fault of {', '.join(kinds)} applies to {', '.join(roles)} "
@@ -157,8 +192,10 @@ class Faults(Control):
             rows.start_table(m["owner"], m["tick"], m["q"])  # after subscribing: no row falls between the two
         coordinated = bool(self.membership.ids("coordinator"))
         launched = {m["role"] for m in self.list() if m.get("started_by") == "launcher"}
+        expected = {(m.role, m.node_id) for m in self.membership.current() if m.role in NODE_ROLES}  # live at the end too
         monitor = Monitor(self.ref, bus=self.bus)
         arrivals: list[tuple[float, int]] = []
+        problems: list[dict[str, Any]] = []
 
         def take_ticks() -> None:
             arrivals.extend(ticks.drain())
@@ -166,11 +203,16 @@ class Faults(Control):
         before_rate = _rate_before(ticks, arrivals)
         events: list[dict[str, Any]] = []
         turn: list[str] = []
-        started = time.monotonic()
+        started, started_at = time.monotonic(), time.time()
+        if not self.membership.ids("agent"):
+            raise OpsError("chaos: no live agent in the run")
         while time.monotonic() - started < duration_s:
+            self.membership.wait_for("agent", 1, timeout=RESTART_TIMEOUT_S)  # e.g. tokens coming back after the router
             agents = [m.node_id for m in self.membership.current("agent")]
             if not agents:
-                raise OpsError("chaos: no live agent in the run")
+                problems.append({"reason": "fault_failed", "detail": f"no live agent at "
+                                 f"{time.monotonic() - started:.1f} s: the chaos ended there"})
+                break
             present = [r for r in roles if set(ROLE_KINDS[r]) & set(kinds)
                        and (r == "agent" or (r == "router" and "router" in launched) or self.membership.ids(r))]
             if not present:
@@ -183,33 +225,93 @@ class Faults(Control):
             kind = rng.choice([k for k in ROLE_KINDS[role] if k in kinds])
             victim = rng.choice(agents) if role == "agent" else role
             hold = rng.uniform(*hold_s)
-            event: dict[str, Any] = {"kind": kind, "role": role, "node": victim,
-                                     "at_s": round(time.monotonic() - started, 3), "hold_s": round(hold, 3)}
-            self._start_fault(event, rng, agents)
-            _wait(hold, take_ticks)
-            self._end_fault(event)
-            event["ended_s"] = round(time.monotonic() - started, 3)
+            at = time.monotonic()
+            planned = at + hold  # the end is due then, whatever the start cost
+            event: dict[str, Any] = {"kind": kind, "role": role, "node": victim, "at_s": round(at - started, 3),
+                                     "hold_s": round(hold, 3), "planned_end_s": round(planned - started, 3)}
             events.append(event)
+            try:
+                router = self._start_router_fault(event) if role == "router" else self._start_fault(event, rng, agents)
+            except OpsError as exc:
+                event.update(applied=False, error=str(exc), ended_s=None, late_s=None)
+                problems.append({"reason": "fault_failed", "node": victim,
+                                 "detail": f"{kind} of {victim} at {event['at_s']} s could not be applied: {exc}"})
+            else:
+                event["applied"] = True
+                _wait_until(planned, take_ticks)
+                if role == "router":
+                    ended, seen = self._end_router_fault(event, *router, planned, arrivals, take_ticks)
+                    event["seen_back_s"] = None if seen is None else round(seen - started, 3)
+                else:
+                    ended, seen = self._end_fault(event), True
+                event["ended_s"] = None if ended is None else round(ended - started, 3)
+                event["late_s"] = None if ended is None else round(ended - planned, 3)
+                if ended is None or seen is None:  # only a router fault: not back, or no traffic through it
+                    problems.append({"reason": "fault_failed", "node": victim,
+                                     "detail": f"{kind} of {victim} at {event['at_s']} s: {event['error']}"})
             _wait(rng.uniform(*gap_s), take_ticks)
-        self.heal()
+        try:
+            self.heal()
+        except OpsError as exc:
+            problems.append({"reason": "fault_failed", "detail": f"the final heal: {exc}"})
+        chaos_s = time.monotonic() - started
         _wait(SETTLE_S, take_ticks)
+        back_by = time.monotonic() + RESTART_TIMEOUT_S  # only a missing node or a silent tick stream waits this long
+        while time.monotonic() < back_by and (self._missing(expected) or time.monotonic() - arrivals[-1][0] > TICKING_S):
+            _wait(0.1, take_ticks)
+        observed = time.monotonic()
+        take_ticks()
+        del arrivals[bisect.bisect_right(arrivals, (observed, float("inf"))):]  # the observation ends here
+        missing = self._missing(expected)
+        router_answers = "router" not in launched or self._answers_through_router()
         monitor.poll()
         view = monitor.view()
-        take_ticks()
-        lost = self._knowledge_lost(rows, coordinated)
-        for event in events:  # event times are relative to the chaos start
-            event["recovery_s"] = _recovery(arrivals, started + event["ended_s"], before_rate)
-        gaps = np.diff([t for t, _ in arrivals]) if len(arrivals) > 1 else np.zeros(1)
-        recoveries = [e["recovery_s"] for e in events if e["recovery_s"] is not None]
-        return {"run_id": self.ref.run_id, "seed": seed, "duration_s": duration_s, "faults": events,
-                "faults_applied": len(events), "roles_hit": sorted({e["role"] for e in events}),
-                "ticks": [arrivals[0][1], arrivals[-1][1]] if arrivals else None,
-                "tick_rate_before": round(before_rate, 1), "longest_stall_s": round(float(gaps.max()), 3),
-                "recovery_s_median": round(float(np.median(recoveries)), 3) if recoveries else None,
-                "recovery_s_max": round(max(recoveries), 3) if recoveries else None,
+        stall = longest_stall(arrivals, observed)
+        silent_s = observed - arrivals[-1][0]
+        stopped = silent_s >= STOPPED_S
+        try:
+            lost: set[tuple[str, int, int, int]] | None = self._knowledge_lost(
+                rows, coordinated, freeze=not stopped and ("world", "world") not in missing)
+        except OpsError as exc:
+            lost = None
+            problems.append({"reason": "fault_failed", "detail": f"the knowledge check: {exc}"})
+        for event in events:  # from the planned end: the earliest the fault could end, so never shorter than it was
+            event["recovery_s"] = _recovery(arrivals, started + event["planned_end_s"], before_rate)
+            event["recovered"] = event["recovery_s"] is not None
+        if lost:
+            problems.append({"reason": "knowledge_lost", "rows": len(lost),
+                             "detail": f"{len(lost)} published update(s) did not reach the swarm table"})
+        if stopped:
+            problems.append({"reason": "stopped", "tick": arrivals[-1][1],
+                             "detail": f"the swarm stopped ticking at tick {arrivals[-1][1]} "
+                                       f"({silent_s:.1f} s without a tick at the end)"})
+        errors = {e["node"]: e["error"] for e in events if e.get("error")}  # the last one per node
+        for role, node in sorted(missing):
+            problems.append({"reason": "not_back", "role": role, "node": node,
+                             "detail": f"{node} ({role}) was live at the start and is not at the end"
+                                       + (f" ({errors[node]})" if node in errors else "")})
+        if not router_answers:
+            problems.append({"reason": "not_back", "role": "router", "node": "router",
+                             "detail": "the launcher does not answer through the router at the end"
+                                       + (f" ({errors['router']})" if "router" in errors else "")})
+        median, top = _recovery_figures([e["recovery_s"] for e in events])
+        return {"run_id": self.ref.run_id, "seed": seed, "duration_s": duration_s, "started_at": round(started_at, 3),
+                "chaos_s": round(chaos_s, 3), "observed_s": round(observed - started, 3), "faults": events,
+                "faults_applied": sum(e["applied"] for e in events),
+                "roles_hit": sorted({e["role"] for e in events if e["applied"]}),
+                "ticks": [arrivals[0][1], arrivals[-1][1]], "tick_rate_before": round(before_rate, 1),
+                "longest_stall_s": round(stall.seconds, 3), "longest_stall_at_s": round(stall.began - started, 3),
+                "longest_stall_open": stall.open, "stopped": stopped,
+                "stopped_at_tick": arrivals[-1][1] if stopped else None,
+                "stopped_at_s": round(arrivals[-1][0] - started, 3) if stopped else None,
+                "recovery_s_median": median, "recovery_s_max": top,
+                "unrecovered_faults": [i for i, e in enumerate(events) if not e["recovered"]],
+                "late_heals": [i for i, e in enumerate(events) if e["applied"] and (e["late_s"] is None or e["late_s"] > LATE_S)],
                 "published_updates": rows.updates, "knowledge_checked_against": "coordinator" if coordinated else "views",
-                "knowledge_lost_rows": len(lost), "knowledge_lost": sorted(lost)[:20],
-                "agreement": view["swarm"]["agreement"]}
+                "knowledge_lost_rows": None if lost is None else len(lost),
+                "knowledge_lost": None if lost is None else sorted(lost)[:20],
+                "agreement": view["swarm"]["agreement"], "agreement_tick": view["swarm"].get("agreement_tick"),
+                "verdict": {"ok": not problems, "problems": problems}}
 
     def _start_fault(self, event: dict[str, Any], rng: random.Random, agents: list[str]) -> None:
         kind, victim = event["kind"], event["node"]
@@ -231,29 +333,108 @@ class Faults(Control):
             if event["groups"][1]:
                 self.partition(event["groups"])
         elif kind == "stop":
-            self.stop(victim, for_s=event["hold_s"] if event["role"] == "router" else None)
+            self.stop(victim)
         elif kind == "kill":
             self.kill(victim)
 
-    def _end_fault(self, event: dict[str, Any]) -> None:
+    def _end_fault(self, event: dict[str, Any]) -> float:
+        """Heal, SIGCONT or respawn the fault's node; when that was done (an error is kept in the event: a node
+        that does not come back is reported by the check at the end)."""
         kind, role, victim = event["kind"], event["role"], event["node"]
-        if role == "router" and kind in ("stop", "kill"):  # the launcher continues or restarts it by itself
-            _wait_ticking(self, RESTART_TIMEOUT_S)
-        elif kind == "stop":
-            self.cont(victim)
-        elif kind == "kill":
-            self.membership.wait_gone(role, victim, timeout=2.0)
-            if role == "agent":
-                self.spawn(victim)
+        try:
+            if kind == "stop":
+                self.cont(victim)
+            elif kind == "kill":
+                self.membership.wait_gone(role, victim, timeout=2.0)
+                if role == "agent":
+                    self.spawn(victim)
+                else:
+                    self.spawn(role=role)
             else:
-                self.spawn(role=role)
-        else:
-            self.heal()
+                self.heal()
+        except OpsError as exc:
+            event["error"] = str(exc)
+        return time.monotonic()
 
-    def _knowledge_lost(self, rows: "PublishedRows", coordinated: bool) -> set[tuple[str, int, int, int]]:
+    def _start_router_fault(self, event: dict[str, Any]) -> tuple[Pending, int | None]:
+        """Stop (for the hold: the launcher sends the SIGCONT) or kill (the launcher restarts it) the router,
+        without waiting for the reply, which the router carries only once it runs again; and the router's pid
+        when it runs on this host (a SIGCONT from here reaches it without passing through it)."""
+        router = next((m for m in self.list() if m["id"] == "router"), {})
+        local_pid = router.get("pid") if router.get("host") == socket.gethostname() else None
+        args = {"id": "router", **({"for_s": event["hold_s"]} if event["kind"] == "stop" else {})}
+        return self.begin(event["kind"], args), local_pid
+
+    def _end_router_fault(self, event: dict[str, Any], pending: Pending, local_pid: int | None, planned: float,
+                          arrivals: list[tuple[float, int]], take_ticks) -> tuple[float | None, float | None]:
+        """(when the router's fault was over, when this session next saw traffic through it), each at or after
+        the planned end, None if not within RESTART_TIMEOUT_S of it. Over: for a stopped router on this host,
+        the first look at its process (/proc) that finds it running again (`end_seen_by` "process"), else the
+        first traffic through it (a tick, or the directive's reply: "traffic"). The traffic is waited for as
+        well: this session's link reconnects after the router, and the next directive needs it. A router
+        still stopped HEAL_GRACE_S after the planned end is continued again from here, every RESEND_EVERY_S,
+        each retry counted in `heal_retries`: by SIGCONT if it runs on this host, and by a `cont` through the
+        launcher (carried once the router runs)."""
+        retries, retry_at, cont, ended = 0, planned + HEAL_GRACE_S, None, None
+        watched = local_pid if event["kind"] == "stop" else None  # a killed router comes back with a new pid
+        try:
+            while True:
+                take_ticks()
+                pending.wait(0)  # a refused directive raises here
+                now = time.monotonic()
+                state = _process_state(watched) if watched and ended is None else None
+                if state in _RUNNING:
+                    ended, event["end_seen_by"] = now, "process"
+                first = bisect.bisect_left(arrivals, (planned,))
+                seen = [arrivals[first][0]] if first < len(arrivals) else []
+                if pending.answered_at is not None:
+                    seen.append(max(planned, pending.answered_at))
+                if seen:  # traffic through the router: it ran by then at the latest
+                    if ended is None or min(seen) < ended:
+                        ended, event["end_seen_by"] = min(seen), "traffic"
+                    return ended, min(seen)
+                if now >= planned + RESTART_TIMEOUT_S:
+                    event["error"] = (f"the router was not back within {RESTART_TIMEOUT_S:.0f} s of its planned end"
+                                      if ended is None else
+                                      f"the router runs but carried no traffic within {RESTART_TIMEOUT_S:.0f} s")
+                    return ended, None
+                if event["kind"] == "stop" and ended is None and now >= retry_at:
+                    retries, retry_at = retries + 1, now + RESEND_EVERY_S
+                    event["heal_retries"] = retries
+                    if local_pid:
+                        try:
+                            os.kill(local_pid, signal.SIGCONT)
+                        except ProcessLookupError:
+                            pass
+                    cont = cont or self.begin("cont", {"id": "router"})
+                if cont is not None:
+                    try:
+                        cont.wait(0)  # re-sent until the router carries it
+                    except OpsError:
+                        pass  # the router was continued meanwhile: nothing to do
+                pending.wait(0.05)
+        except OpsError as exc:
+            event["error"] = str(exc)
+            return ended, None
+
+    def _missing(self, expected: set[tuple[str, str]]) -> set[tuple[str, str]]:
+        """The (role, id) of `expected` whose token is not live now."""
+        return {(role, node) for role, node in expected if node not in self.membership.ids(role)}
+
+    def _answers_through_router(self) -> bool:
+        try:
+            request(self.bus, "list", timeout=self.timeout)
+            return True
+        except OpsError:
+            return False
+
+    def _knowledge_lost(self, rows: "PublishedRows", coordinated: bool, freeze: bool = True
+                        ) -> set[tuple[str, int, int, int]]:
         """The (agent, state, action, tick) updates agents published that did not reach the swarm table (see
-        the module docstring). The world is stopped meanwhile, so no row is in flight."""
-        self.stop("world")
+        the module docstring). `freeze`: the world is stopped meanwhile, so no row is in flight (a swarm that
+        stopped by itself has none in flight, and its world is left as it is)."""
+        if freeze:
+            self.stop("world")
         try:
             time.sleep(SETTLE_IN_FLIGHT_S)
             run = self.bus.run_id
@@ -265,7 +446,8 @@ class Faults(Control):
             views = [m["q"] for _, m in self.bus.get(keys.q_view_all(run), "table", timeout=REPLY_TIMEOUT_S)]
             return rows.missing_from_views(views, current)
         finally:
-            self.cont("world")
+            if freeze:
+                self.cont("world")
 
 
 class PublishedRows:
@@ -329,17 +511,24 @@ class PublishedRows:
             return lost
 
 
-def _wait_ticking(faults: "Faults", timeout: float) -> None:
-    """Until the world's ticks reach this session again (after the router came back), or `timeout`."""
-    seen = Inbox()
-    faults.bus.subscribe(keys.tick(faults.bus.run_id), "tick", seen)
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and seen.get(0.1) is None:
-        pass
+_RUNNING = ("R", "S", "D", "I")  # /proc states of a process that runs (or waits to)
+
+
+def _process_state(pid: int) -> str | None:
+    """A local process's state letter from /proc (None: no such process, or no /proc)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return None
 
 
 def _wait(seconds: float, during) -> None:
-    until = time.monotonic() + seconds
+    _wait_until(time.monotonic() + seconds, during)
+
+
+def _wait_until(until: float, during) -> None:
+    """Until time.monotonic() `until`, calling `during` every 50 ms."""
     while time.monotonic() < until:
         time.sleep(min(0.05, max(0.0, until - time.monotonic())))  # a fixed schedule, not a synchronisation
         during()
@@ -370,8 +559,35 @@ def _recovery(arrivals: list[tuple[float, int]], ended: float, before_rate: floa
     return None
 
 
+def _recovery_figures(recoveries: list[float | None]) -> tuple[float | None, float | None]:
+    """Median and max of the faults' recoveries, one that never came counting as endless: None where that
+    decides the figure, so neither is ever smaller than what happened."""
+    if not recoveries:
+        return None, None
+    values = np.array([np.inf if r is None else r for r in recoveries])
+    median, top = float(np.median(values)), float(values.max())
+    return (round(median, 3) if np.isfinite(median) else None), (round(top, 3) if np.isfinite(top) else None)
+
+
+class Stall(NamedTuple):
+    seconds: float  # the gap's length
+    began: float  # the arrival time of the tick before it
+    tick: int  # that tick
+    open: bool  # no tick came after it before the end of the observation
+
+
+def longest_stall(arrivals: list[tuple[float, int]], until: float) -> Stall:
+    """The longest gap of a tick stream, given as (arrival time, tick) pairs in arrival order and observed until
+    `until`: between two consecutive ticks, or from the last one to `until` (`open`: the stream was silent then)."""
+    if not arrivals:
+        raise ValueError("longest_stall: no tick arrived")
+    times = np.array([t for t, _ in arrivals] + [max(until, arrivals[-1][0])])
+    i = int(np.argmax(np.diff(times)))
+    return Stall(float(times[i + 1] - times[i]), float(times[i]), int(arrivals[i][1]), i == len(arrivals) - 1)
+
+
 def report_json(report: dict[str, Any]) -> str:
     return json.dumps(report, default=lambda o: o.item() if hasattr(o, "item") else str(o))
 
 
-__all__ = ["Faults", "OpsError", "CHAOS_KINDS", "report_json"]
+__all__ = ["Faults", "OpsError", "CHAOS_KINDS", "longest_stall", "report_json"]
