@@ -64,7 +64,23 @@ def test_actuator_flags_agree_with_rps_validate_on_random_commands():
 
 # ---- dynamics -------------------------------------------------------------------------------
 
-def test_unicycle_step_is_bit_identical_to_rps_step_over_many_steps():
+def test_unicycle_step_is_bit_identical_to_rps_step_over_many_steps_where_numpy_takes_the_c_librarys_arctan2():
+    """rps wraps headings with numpy's arctan2, which on AVX-512 is numpy's own kernel, not the C library's that
+    our step takes on every CPU (core/portable.py): so rps is compared with those kernels off, in a subprocess."""
+    import os
+    import subprocess
+    import sys
+
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+    wide = [f for f in __cpu_dispatch__ if (f.startswith("AVX512") or f == "X86_V4") and __cpu_features__.get(f)]
+    if wide and os.environ.get("NPY_DISABLE_CPU_FEATURES") is None:
+        done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                               f"{__file__}::test_unicycle_step_is_bit_identical_to_rps_step_over_many_steps_where_numpy_takes_the_c_librarys_arctan2"],
+                              env={**os.environ, "NPY_DISABLE_CPU_FEATURES": " ".join(wide)}, capture_output=True,
+                              text=True, timeout=300)
+        assert done.returncode == 0, done.stdout[-3000:]
+        return
     rng = np.random.default_rng(2)
     n = 12
     poses = np.vstack([rng.uniform(-1.5, 1.5, n), rng.uniform(-0.9, 0.9, n),

@@ -20,6 +20,7 @@ import math
 import numba
 import numpy as np
 
+from qrts_swarm.core import portable
 from qrts_swarm.core.certificates import (CertificateStats,
                                           create_unicycle_differential_drive_barrier_certificate_with_boundary)
 from qrts_swarm.core.config import AvoidanceConfig, RobotConfig
@@ -69,8 +70,7 @@ class CollisionAvoidance:
         if nearby.any():
             pose = poses[:, nearby]
             heading = np.empty((2, pose.shape[1]))
-            np.cos(pose[2], out=heading[0])
-            np.sin(pose[2], out=heading[1])
+            heading[0], heading[1] = portable.cos(pose[2]), portable.sin(pose[2])
             goals = pose[:2] + self.config.goal_distance * heading  # Algorithm 1: ahead along the heading
             dxi = self.position_controller(pose[:2], goals)
             velocities[:, nearby] = self.si_to_uni_dynamics(dxi, pose)

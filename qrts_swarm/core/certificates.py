@@ -482,10 +482,10 @@ def _differential_drive_certificate(disturbance, wheel_vel_limit, base_length, w
     l = projection_distance
     wheels_to_unicycle = np.array([[wheel_radius / 2, wheel_radius / 2],
                                    [-wheel_radius / base_length, wheel_radius / base_length]])  # D
-    unicycle_to_wheels = np.linalg.inv(wheels_to_unicycle)
-    weighted = np.diag([1.0, l]) @ wheels_to_unicycle  # (v - v_hat)^2 + l^2 (w - w_hat)^2 in wheel speeds
+    unicycle_to_wheels = _inverse_2x2(wheels_to_unicycle)
+    weighted = wheels_to_unicycle * np.array([[1.0], [l]])  # (v - v_hat)^2 + l^2 (w - w_hat)^2 in wheel speeds
     # rows read -h_dot <= gain h^3 + min over the wheel disturbance box corners (+-d, +-d) of h_dot . delta
-    qp = _SafetyQP(weighted.T @ weighted, barrier_gain, safety_radius, sides, disturbance=disturbance,
+    qp = _SafetyQP(_times_2x2(weighted.T, weighted), barrier_gain, safety_radius, sides, disturbance=disturbance,
                    box_limit=float(wheel_vel_limit))
     wheel_inside_limit = wheel_vel_limit * (1 - 1e-9)
 
@@ -499,10 +499,22 @@ def _differential_drive_certificate(disturbance, wheel_vel_limit, base_length, w
             return np.array(dxu, dtype=float)  # exactly the nominal command, no round trip through D
         # the solver may end 1e-9 over an active wheel limit; keep the round trip through (v, w) and
         # the world's per-wheel check (strict >) under it
-        return wheels_to_unicycle @ np.minimum(np.maximum(wheels, -wheel_inside_limit), wheel_inside_limit)
+        return _times_2x2(wheels_to_unicycle, np.minimum(np.maximum(wheels, -wheel_inside_limit), wheel_inside_limit))
 
     robust_barriers.stats = qp.stats
     return robust_barriers
+
+
+def _times_2x2(m: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """m (2, 2) @ x (2, N) as two products and a sum per entry: numpy's matmul goes to BLAS, whose kernel
+    (and so its rounding) is chosen per CPU (docs/design.md, "The same bits on every CPU")."""
+    return np.stack((m[0, 0] * x[0] + m[0, 1] * x[1], m[1, 0] * x[0] + m[1, 1] * x[1]))
+
+
+def _inverse_2x2(m: np.ndarray) -> np.ndarray:
+    """The inverse of a 2x2 matrix by its adjugate (LAPACK's, like BLAS's, is chosen per CPU)."""
+    det = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
+    return np.array([[m[1, 1], -m[0, 1]], [-m[1, 0], m[0, 0]]]) / det
 
 
 @numba.njit(cache=True, nogil=True)

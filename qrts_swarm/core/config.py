@@ -91,7 +91,9 @@ class LearningConfig:
 
     alpha: float = 0.2  # learning rate
     gamma: float = 0.8  # discount
-    epsilon: float = flag(0.8, "Exploration while training: the probability of a random action.")
+    # 0.2: the paper's figures read its "epsilon 0.8" as the probability of the greedy action (docs/design.md);
+    # qrts_swarm/data/arms/text.json keeps the text's reading, 0.8 random
+    epsilon: float = flag(0.2, "Exploration while training: the probability of a random action.")
     eval_epsilon: float = 0.0  # while evaluating
     beta: float = flag(0.1, "Q-RTS independence factor of eq. 2 (1 = independent agents).")
     step_delay: int = flag(1, "D: hold each action D iterations after a Q-learning step.")

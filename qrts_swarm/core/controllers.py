@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from qrts_swarm.core import portable
+
 
 def limit_magnitude(vectors: np.ndarray, limit: float) -> np.ndarray:
     """A copy of `vectors` (2, N) with every column longer than `limit` scaled down to length `limit`."""
@@ -58,10 +60,10 @@ def create_si_to_uni_dynamics(linear_velocity_gain=1, angular_velocity_limit=np.
     _require(angular_velocity_limit >= 0, "angular_velocity_limit must not be negative")
 
     def si_to_uni_dyn(dxi, poses):
-        cos_h, sin_h = np.cos(poses[2]), np.sin(poses[2])
+        cos_h, sin_h = portable.cos(poses[2]), portable.sin(poses[2])
         dxu = np.empty((2, dxi.shape[1]))
         dxu[0] = linear_velocity_gain * (cos_h * dxi[0] + sin_h * dxi[1])
-        dxu[1] = angular_velocity_limit * np.arctan2(-sin_h * dxi[0] + cos_h * dxi[1], dxu[0]) / (np.pi / 2)
+        dxu[1] = angular_velocity_limit * portable.arctan2(-sin_h * dxi[0] + cos_h * dxi[1], dxu[0]) / (np.pi / 2)
         return dxu
 
     return si_to_uni_dyn
@@ -77,7 +79,7 @@ def create_si_to_uni_mapping(projection_distance=0.05, angular_velocity_limit=np
     _require(angular_velocity_limit >= 0, "angular_velocity_limit must not be negative")
 
     def si_to_uni_dyn(dxi, poses):
-        cos_h, sin_h = np.cos(poses[2]), np.sin(poses[2])
+        cos_h, sin_h = portable.cos(poses[2]), portable.sin(poses[2])
         dxu = np.empty((2, dxi.shape[1]))
         dxu[0] = cos_h * dxi[0] + sin_h * dxi[1]
         dxu[1] = (1 / projection_distance) * (-sin_h * dxi[0] + cos_h * dxi[1])
@@ -85,7 +87,7 @@ def create_si_to_uni_mapping(projection_distance=0.05, angular_velocity_limit=np
         return dxu
 
     def uni_to_si_states(poses):
-        return poses[:2] + projection_distance * np.vstack((np.cos(poses[2]), np.sin(poses[2])))
+        return poses[:2] + projection_distance * np.vstack((portable.cos(poses[2]), portable.sin(poses[2])))
 
     return si_to_uni_dyn, uni_to_si_states
 
@@ -98,7 +100,7 @@ def create_uni_to_si_dynamics(projection_distance=0.05):
     _require(projection_distance > 0, "projection_distance must be positive")
 
     def uni_to_si_dyn(dxu, poses):
-        cos_h, sin_h = np.cos(poses[2]), np.sin(poses[2])
+        cos_h, sin_h = portable.cos(poses[2]), portable.sin(poses[2])
         dxi = np.empty((2, dxu.shape[1]))
         dxi[0] = cos_h * dxu[0] - projection_distance * sin_h * dxu[1]
         dxi[1] = sin_h * dxu[0] + projection_distance * cos_h * dxu[1]
@@ -116,9 +118,9 @@ def create_clf_unicycle_position_controller(linear_velocity_gain=0.8, angular_ve
 
     def position_uni_clf_controller(states, positions):
         error = positions - states[:2]
-        heading_error = np.arctan2(error[1], error[0]) - states[2]
+        heading_error = portable.arctan2(error[1], error[0]) - states[2]
         distance = np.linalg.norm(error, axis=0)
-        return np.vstack((linear_velocity_gain * distance * np.cos(heading_error),
-                          angular_velocity_gain * distance * np.sin(heading_error)))
+        return np.vstack((linear_velocity_gain * distance * portable.cos(heading_error),
+                          angular_velocity_gain * distance * portable.sin(heading_error)))
 
     return position_uni_clf_controller

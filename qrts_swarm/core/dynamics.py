@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass
 import numba
 import numpy as np
 
+from qrts_swarm.core import portable
 from qrts_swarm.core.config import RobotConfig
 
 
@@ -83,14 +84,13 @@ def unicycle_step(poses: np.ndarray, velocities: np.ndarray, robot: RobotConfig)
     new = np.empty_like(poses, dtype=float)
     # x += dt cos(heading) v, y += dt sin(heading) v, in rps's order, on both rows at once
     step = new[:2]
-    np.cos(heading, out=step[0])
-    np.sin(heading, out=step[1])
+    step[0], step[1] = portable.cos(heading), portable.sin(heading)
     step *= dt
     step *= velocities[0]
     np.add(poses[:2], step, out=step)  # poses + step, in rps's operand order
     turned = dt * velocities[1]
     np.add(heading, turned, out=turned)
-    np.arctan2(np.sin(turned), np.cos(turned), out=new[2])
+    new[2] = portable.arctan2(portable.sin(turned), portable.cos(turned))
     return new
 
 

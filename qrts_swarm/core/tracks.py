@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from qrts_swarm.core import geometry
+from qrts_swarm.core import geometry, portable
 from qrts_swarm.core.config import RobotConfig
 
 ARENA = RobotConfig().arena  # x_min, x_max, y_min, y_max
@@ -171,7 +171,7 @@ def _accept_spaced(accepted: np.ndarray, candidates: np.ndarray, spacing: float,
 def _ellipse(cx: float, cy: float, a: float, b: float, n: int = 64) -> np.ndarray:
     """(n, 2) vertices of an ellipse with semi-axes a (x), b (y), the first at angle 0."""
     theta = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
-    return np.column_stack([cx + a * np.cos(theta), cy + b * np.sin(theta)])
+    return np.column_stack([cx + a * portable.cos(theta), cy + b * portable.sin(theta)])
 
 
 def _rounded_rectangle(cx: float, cy: float, half_w: float, half_h: float, radius: float,
@@ -185,7 +185,7 @@ def _rounded_rectangle(cx: float, cy: float, half_w: float, half_h: float, radiu
     points = []
     for ox, oy, start in corners:  # 4 corner arcs, each a quarter turn
         angle = start + np.linspace(0.0, math.pi / 2, per_corner)
-        points.append(np.column_stack([cx + ox + radius * np.cos(angle), cy + oy + radius * np.sin(angle)]))
+        points.append(np.column_stack([cx + ox + radius * portable.cos(angle), cy + oy + radius * portable.sin(angle)]))
     return np.vstack(points)
 
 

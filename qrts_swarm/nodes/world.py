@@ -43,7 +43,7 @@ REALTIME_HZ = 30.0
 SETTLE_S = 0.3  # declarations travel in ms; this margin makes "token seen" imply "subscribers known"
 START_TIMEOUT_S = 60.0
 SNAPSHOT_EVERY = 500
-CARRY_BUDGET = MAX_PAYLOAD_BYTES // 2  # bytes of row messages one tick carries at most (the rest: the next)
+CARRY_BUDGET = MAX_PAYLOAD_BYTES // 2  # bytes of row messages one tick carries at most (the rest: on `carry`)
 
 
 def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,

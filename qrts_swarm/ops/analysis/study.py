@@ -7,7 +7,7 @@ paper where it is ambiguous, over seeds, with a convergence measure that works o
 An ARM is a named config change over Config()'s defaults, stored as a `run --config` file in
 qrts_swarm/data/arms/<name>.json, so anyone can train one arm alone:
 
-    text                 the paper's text: epsilon 0.8 is the probability of a RANDOM action (Config's default)
+    text                 the paper's text: epsilon 0.8 is the probability of a RANDOM action
     figures              the paper's figures: 0.8 is the probability of the GREEDY action, i.e. epsilon 0.2
     figures_independent  figures, but independent learners (no swarm table): the sharing test
     figures_cert2        figures, with MATLAB create_uni_barrier_certificate2's defaults (gain 150, radius
@@ -72,7 +72,7 @@ def arm_file(name: str) -> Path:
 
 
 ARMS: dict[str, Arm] = {a.name: a for a in [
-    Arm("text", "the paper's text: epsilon 0.8 = probability of a random action (Config's default)", (1, 4, 8), True),
+    Arm("text", "the paper's text: epsilon 0.8 = probability of a random action", (1, 4, 8), True),
     Arm("figures", "the paper's figures: 0.8 = probability of the greedy action, i.e. epsilon 0.2", (1, 4, 8), True),
     Arm("figures_independent", "figures' reading, independent learners (no swarm table)", (4, 8)),
     Arm("figures_cert2", "figures' reading, MATLAB certificate2 defaults (0.12 m, 0.03 m, d = 7, no boundary)", (4, 8)),
