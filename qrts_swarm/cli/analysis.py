@@ -3,6 +3,7 @@ page) and `render` (pictures of a run)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shlex
 from pathlib import Path
@@ -12,6 +13,7 @@ import click
 
 from qrts_swarm.cli.common import fail, read_json
 from qrts_swarm.core.tracks import TrackError
+from qrts_swarm.ops.analysis import executors
 from qrts_swarm.ops.analysis import experiments as ops
 from qrts_swarm.ops.analysis import resilience, study
 
@@ -24,6 +26,31 @@ def experiment() -> None:
 def _jobs_option(f):
     return click.option("--jobs", type=int, default=ops.JOBS, show_default=True,
                         help="Worker processes (one core each).")(f)
+
+
+def _executor_options(f):
+    f = click.option("--address", default=None, metavar="HOST:PORT",
+                     help="With --executor ray: the Ray head's address (`ray start --head --port PORT`); unset: "
+                          "RAY_ADDRESS, else a Ray of its own with --jobs CPUs.")(f)
+    return click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+                        help="Where the runs execute: this machine's worker processes, or a Ray cluster "
+                             "(pip install 'qrts-swarm[cluster]'; docs/cluster.md).")(f)
+
+
+@contextlib.contextmanager
+def _started(kind: str, jobs: int, address: str | None):
+    """The executor the flags name, released on the way out; a missing Ray, a bad --address or a node running
+    another qrts-swarm is one line, exit 2."""
+    try:
+        with executors.create(kind, jobs, address) as executor:
+            yield executor
+    except executors.ExecutorError as exc:
+        fail(str(exc))
+
+
+def _executor_flags(kind: str, address: str | None) -> list[str]:
+    """The executor's flags in an invocation's logged command."""
+    return [] if kind == "local" else ["--executor", kind, *(["--address", shlex.quote(address)] if address else [])]
 
 
 def _checked_out(out: str, jobs: int, seed: int = 0) -> Path:
@@ -54,9 +81,10 @@ def _experiment_command(name: str, summary: str) -> None:
                        "command again resumes) [default: runs/experiments/NAME].")
     @click.option("--seed", type=int, default=0, show_default=True, help="Seed of every run.")
     @_jobs_option
+    @_executor_options
     @click.option("--dry-run", is_flag=True, help="Print the runs and the estimated wall time; run nothing.")
     @click.option("--quiet", is_flag=True, help="No progress bar.")
-    def command(quick, out, seed, jobs, dry_run, quiet) -> None:
+    def command(quick, out, seed, jobs, executor, address, dry_run, quiet) -> None:
         out_dir = _checked_out(out or f"runs/experiments/{name}", jobs, seed)
         runs = ops.plan([name], ops.QUICK if quick else ops.FULL, seed)
         if dry_run:
@@ -67,9 +95,11 @@ def _experiment_command(name: str, summary: str) -> None:
                        f"~{ops.estimate_wall_s(runs, jobs) / 60:,.1f} min with {jobs} worker(s)")
             return
         command = " ".join(["qrts-swarm experiment", name, *(["--quick"] if quick else []), "--out",
-                            shlex.quote(str(out_dir)), "--seed", str(seed), "--jobs", str(jobs)])
-        results = ops.run_experiments([name], out_dir, quick=quick, seed=seed, jobs=jobs, progress=not quiet,
-                                      command=command)
+                            shlex.quote(str(out_dir)), "--seed", str(seed), "--jobs", str(jobs),
+                            *_executor_flags(executor, address)])
+        with _started(executor, jobs, address) as started:
+            results = ops.run_experiments([name], out_dir, quick=quick, seed=seed, jobs=jobs, progress=not quiet,
+                                          command=command, executor=started)
         _print_results(results, ("srp_final", "convergence_iteration", "full_run_estimate"), out_dir)
 
 
@@ -79,13 +109,14 @@ _experiment_command(ops.ALL, "Every experiment above, in parallel workers, large
 
 
 def _grid_options(out: str, quick_help: str):
-    """The options of a resumable grid command: --quick, --out, --jobs, --dry-run, --quiet."""
+    """The options of a resumable grid command: --quick, --out, --jobs, --executor, --address, --dry-run, --quiet."""
     def decorate(f):
         for option in reversed([
                 click.option("--quick", is_flag=True, help=quick_help),
                 click.option("--out", type=click.Path(file_okay=False), default=out, show_default=True,
                              help="Output folder: results.json, the PNGs and runs/ (the same command again resumes)."),
                 _jobs_option,
+                _executor_options,
                 click.option("--dry-run", is_flag=True, help="Print the grid and the estimated wall time; run nothing."),
                 click.option("--quiet", is_flag=True, help="No progress bars: one line per finished run.")]):
             f = option(f)
@@ -95,7 +126,7 @@ def _grid_options(out: str, quick_help: str):
 
 @experiment.command("study", short_help="The reproduction study: both readings, sharing, certificates, over seeds")
 @_grid_options("runs/study", "CI sizes (under 3 minutes on 2 cores), same pipeline.")
-def experiment_study(quick, out, jobs, dry_run, quiet) -> None:
+def experiment_study(quick, out, jobs, executor, address, dry_run, quiet) -> None:
     """The reproduction study (docs/results.md): the arms of ops/analysis/study.py at 1, 4 and 8 agents over seeds."""
     out_dir = _checked_out(out, jobs)
     protocol = study.QUICK if quick else study.FULL
@@ -108,14 +139,16 @@ def experiment_study(quick, out, jobs, dry_run, quiet) -> None:
                    f"min with {jobs} worker(s)")
         return
     command = " ".join(["qrts-swarm experiment study", *(["--quick"] if quick else []), "--out",
-                        shlex.quote(str(out_dir)), "--jobs", str(jobs)])
-    results = study.run_study(out_dir, quick=quick, jobs=jobs, progress=not quiet, command=command)
+                        shlex.quote(str(out_dir)), "--jobs", str(jobs), *_executor_flags(executor, address)])
+    with _started(executor, jobs, address) as started:
+        results = study.run_study(out_dir, quick=quick, jobs=jobs, progress=not quiet, command=command,
+                                  executor=started)
     _print_results(results, ("reproduction_arm", "srp_final", "convergence_iteration", "sharing_speedup"), out_dir)
 
 
 @experiment.command("resilience", short_help="Learning through bad links: loss, range, churn, the relay, over seeds")
 @_grid_options("runs/resilience", "CI sizes (about two minutes on 2 cores), same pipeline.")
-def experiment_resilience(quick, out, jobs, dry_run, quiet) -> None:
+def experiment_resilience(quick, out, jobs, executor, address, dry_run, quiet) -> None:
     """The resilience grid (docs/resilience.md): ops/analysis/resilience.py's conditions over seeds, in process,
     then one bus run per mode under 30 % loss beside its in-process twin."""
     out_dir = _checked_out(out, jobs)
@@ -129,8 +162,10 @@ def experiment_resilience(quick, out, jobs, dry_run, quiet) -> None:
                    f"worker(s), then {len(resilience.bus_runs(protocol))} bus runs of {protocol.bus_iterations} ticks")
         return
     command = " ".join(["qrts-swarm experiment resilience", *(["--quick"] if quick else []), "--out",
-                        shlex.quote(str(out_dir)), "--jobs", str(jobs)])
-    results = resilience.run_resilience(out_dir, quick=quick, jobs=jobs, progress=not quiet, command=command)
+                        shlex.quote(str(out_dir)), "--jobs", str(jobs), *_executor_flags(executor, address)])
+    with _started(executor, jobs, address) as started:
+        results = resilience.run_resilience(out_dir, quick=quick, jobs=jobs, progress=not quiet, command=command,
+                                            executor=started)
     _print_results(results, resilience.HEADLINE, out_dir)
 
 

@@ -5,9 +5,10 @@
 
 Every experiment is a list of runs (RunSpec). A run trains one configuration with
 engine.train and, if asked, evaluates its trained tables afterwards (Table 2, Fig. 10); runs that
-several experiments share (the D = 1 runs of Figs. 6-9 and Table 2) are run once. Runs go to
-worker processes ("spawn"), largest first; each worker sends back only small data: the
-movmean-smoothed MCR downsampled, per-episode SRP, the evaluation figures. The figures
+several experiments share (the D = 1 runs of Figs. 6-9 and Table 2) are run once. Runs go to an
+executor (ops/analysis/executors.py: this machine's spawned worker processes, or a Ray cluster), largest
+first; each worker sends back only small data: the movmean-smoothed MCR downsampled, per-episode SRP, the
+evaluation figures and the tables' sha256. The figures
 (ops/analysis/figures.py) and results.json are drawn from those results alone, so `report` can redraw them.
 Each finished run is also written to <out>/runs/<name>.json: the same command run again after an
 interruption (Ctrl-C, a crash, a reboot) redoes only the runs that had not finished.
@@ -25,12 +26,9 @@ Design decisions (docs/results.md repeats them):
 
 from __future__ import annotations
 
-import concurrent.futures as futures
+import contextlib
 import dataclasses
 import json
-import multiprocessing
-import os
-import queue as queue_module
 import socket
 import time
 from dataclasses import dataclass
@@ -44,6 +42,8 @@ from qrts_swarm.core.config import Config, LearningConfig
 from qrts_swarm.core.metrics import curve_figures, mcr, srp, srp_per_episode
 from qrts_swarm.core.tracks import create_track
 from qrts_swarm.engine import rundir
+from qrts_swarm.ops.analysis import executors
+from qrts_swarm.ops.analysis.executors import Job
 
 RESULTS_SCHEMA = "qrts-swarm/experiments/1"
 EVALUATION_SEED_OFFSET = 1  # evaluation episodes start from poses the training never saw
@@ -195,17 +195,7 @@ def estimate_wall_s(runs: list[RunSpec], jobs: int, ticks_per_s: dict[int, float
 
 # ---- one run, in a worker process ------------------------------------------------------------
 
-_progress_queue: Any = None  # set in each worker by _init_worker
-
-
-def _init_worker(progress_queue: Any) -> None:
-    global _progress_queue
-    _progress_queue = progress_queue
-
-
-def _report(name: str, tick: int) -> None:
-    if _progress_queue is not None:
-        _progress_queue.put((name, tick))
+_report = executors.report  # a run's ticks, to the driver's progress bar
 
 
 def execute(spec: RunSpec) -> dict[str, Any]:
@@ -237,6 +227,9 @@ def execute(spec: RunSpec) -> dict[str, Any]:
         "srp_per_episode": srp_per_episode(trained.inside, cfg.iterations).round(3).tolist(),
         "avoidance_share": round(float(trained.avoiding.mean()), 5),
         "violations": trained.violations,
+        # the trained tables' fingerprints (as summary.json's): the same seed gives them on any executor
+        "q_swarm_sha256": rundir.q_swarm_sha256(trained.q_swarm),
+        "q_local_sha256": [rundir.q_swarm_sha256(q) for q in trained.q_local],
     }
     done = trained.ticks
     if spec.evaluation_episodes:
@@ -304,7 +297,8 @@ def _dynamic(spec: RunSpec, cfg: Config, q_local: np.ndarray, done: int) -> dict
 # ---- the runner ------------------------------------------------------------------------------
 
 def run_experiments(names: list[str], out: Path, *, quick: bool = False, seed: int = 0, jobs: int = JOBS,
-                    progress: bool = True, command: str = "") -> dict[str, Any]:
+                    progress: bool = True, command: str = "", executor: executors.Executor | None = None
+                    ) -> dict[str, Any]:
     """Run the experiments `names` (or "paper" = all), write their PNGs and results.json into `out`."""
     from qrts_swarm.ops.analysis import figures
 
@@ -314,13 +308,15 @@ def run_experiments(names: list[str], out: Path, *, quick: bool = False, seed: i
     protocol = QUICK if quick else FULL
     runs = plan(names, protocol, seed)
     start = time.perf_counter()
-    run_results, reused = run_resumable(runs, out / "runs", jobs, progress)
+    executor = executor or executors.LocalExecutor(jobs)
+    run_results, reused = run_resumable(runs, out / "runs", jobs, progress, executor=executor)
     wall_s = time.perf_counter() - start
 
     experiments = list(EXPERIMENTS) if ALL in names else names
     results = assemble(run_results, experiments, protocol, quick=quick, seed=seed, jobs=jobs, wall_s=wall_s,
                        command=command)
     results["reused_runs"] = reused  # finished by an earlier, interrupted invocation: not in wall_s
+    results["executor"] = executor.describe()
     out.mkdir(parents=True, exist_ok=True)
     figures.write_figures(results, out)
     rundir.write_json(out / "results.json", results)
@@ -341,61 +337,46 @@ def finished_run(run_dir: Path, spec: RunSpec) -> dict[str, Any] | None:
     return saved
 
 
-def run_resumable(runs: list[RunSpec], run_dir: Path, jobs: int, progress: bool
-                  ) -> tuple[dict[str, dict[str, Any]], list[str]]:
+def run_resumable(runs: list[RunSpec], run_dir: Path, jobs: int, progress: bool, *,
+                  executor: executors.Executor | None = None) -> tuple[dict[str, dict[str, Any]], list[str]]:
     """Every run's result, in `runs` order: those an earlier invocation finished (<run_dir>/<name>.json) read
-    back, the others run in `jobs` workers. Returns (results by name, the names read back)."""
+    back, the others run by `executor` (default: `jobs` local workers). Returns (results by name, the names
+    read back)."""
     reused = {spec.name: done for spec in runs if (done := finished_run(run_dir, spec)) is not None}
-    fresh = _run_pool([spec for spec in runs if spec.name not in reused], jobs, progress, run_dir)
+    fresh = run_jobs([run_job(spec) for spec in runs if spec.name not in reused],
+                     executor or executors.LocalExecutor(jobs), progress, run_dir)
     return {spec.name: reused.get(spec.name) or fresh[spec.name] for spec in runs}, sorted(reused)
 
 
-def _run_pool(runs: list[RunSpec], jobs: int, progress: bool, run_dir: Path | None = None) -> dict[str, dict[str, Any]]:
-    """Every run in `jobs` spawned workers, largest first, with one progress bar per run and a total.
-    Each finished run is written to <run_dir>/<name>.json at once (atomically): an interrupted
-    invocation, run again with the same --out, does only the runs that had not finished."""
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")  # one core per worker: BLAS threads would fight the other workers
-    context = multiprocessing.get_context("spawn")
-    progress_queue = context.Queue()
+def run_job(spec: RunSpec) -> Job:
+    """`spec` as an executor's job: execute(spec) in one process, on one CPU."""
+    return Job(spec.name, execute, (spec,), spec.ticks())
+
+
+def run_jobs(jobs: list[Job], executor: executors.Executor, progress: bool, run_dir: Path | None = None,
+             note: Callable[[dict[str, Any]], str] = lambda r: f"{r['ticks_per_s']:,.0f} ticks/s"
+             ) -> dict[str, dict[str, Any]]:
+    """Every job through `executor`, with one progress bar per run and a total. Each finished run is written
+    to <run_dir>/<name>.json at once (atomically), here on the driver: an interrupted invocation, run again
+    with the same --out, does only the runs that had not finished. `note`: the log line's end (--quiet)."""
     results: dict[str, dict[str, Any]] = {}
-    with _Bar(progress, runs) as bar, futures.ProcessPoolExecutor(
-            max_workers=max(1, min(jobs, len(runs))), mp_context=context,
-            initializer=_init_worker, initargs=(progress_queue,)) as pool:
-        pending = {pool.submit(execute, spec): spec for spec in runs}  # submitted largest first
-        try:
-            while pending:
-                finished, _ = futures.wait(pending, timeout=0.25, return_when=futures.FIRST_COMPLETED)
-                _drain(progress_queue, bar)
-                for future in finished:
-                    spec = pending.pop(future)
-                    results[spec.name] = future.result()  # a worker's exception surfaces here
-                    if run_dir is not None:
-                        rundir.write_json(run_dir / f"{spec.name}.json", results[spec.name])
-                    bar.update(spec.name, spec.ticks())
-                    if not progress:  # a log line per finished run, for runs in the background
-                        print(f"{time.strftime('%H:%M:%S')} done {spec.name} ({len(results)}/{len(runs)}, "
-                              f"{results[spec.name]['ticks_per_s']:,.0f} ticks/s)", flush=True)
-        except BaseException:  # a failed run or Ctrl-C: do not start the runs still queued
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
+    with _Bar(progress, jobs) as bar, contextlib.closing(executor.completed(jobs, bar.update)) as finished:
+        for job, result in finished:  # closing(): an exception here cancels the executor's remaining runs
+            results[job.name] = result
+            if run_dir is not None:
+                rundir.write_json(run_dir / f"{job.name}.json", result)
+            bar.update(job.name, job.ticks)
+            if not progress:  # a log line per finished run, for runs in the background
+                print(f"{time.strftime('%H:%M:%S')} done {job.name} ({len(results)}/{len(jobs)}, {note(result)})",
+                      flush=True)
     return results
 
 
-def _drain(progress_queue: Any, bar: "_Bar") -> None:
-    while True:
-        try:
-            name, tick = progress_queue.get_nowait()
-        except queue_module.Empty:
-            return
-        bar.update(name, tick)
-
-
 class _Bar:
-    """A rich progress bar: the total over all runs, and one line per run (or nothing)."""
+    """A rich progress bar: the total over all runs (with its ETA), and one line per run (or nothing)."""
 
-    def __init__(self, enabled: bool, runs: list[RunSpec]):
-        self.enabled, self.runs = enabled, runs
+    def __init__(self, enabled: bool, jobs: list[Job]):
+        self.enabled, self.jobs = enabled, jobs
         self.done: dict[str, int] = {}
 
     def __enter__(self) -> "_Bar":
@@ -406,12 +387,12 @@ class _Bar:
             self.progress = Progress(TextColumn("{task.description:<16}"), BarColumn(), MofNCompleteColumn(),
                                      TimeElapsedColumn(), TimeRemainingColumn())
             self.progress.__enter__()
-            self.total = self.progress.add_task("all runs", total=sum(s.ticks() for s in self.runs))
-            self.tasks = {s.name: self.progress.add_task(s.name, total=s.ticks(), start=False) for s in self.runs}
+            self.total = self.progress.add_task("all runs", total=sum(j.ticks for j in self.jobs))
+            self.tasks = {j.name: self.progress.add_task(j.name, total=j.ticks, start=False) for j in self.jobs}
         return self
 
     def update(self, name: str, tick: int) -> None:
-        self.done[name] = max(self.done.get(name, 0), tick)
+        self.done[name] = max(self.done.get(name, 0), tick)  # a retried run starts again from 0: keep its best
         if self.enabled:
             self.progress.start_task(self.tasks[name])  # a run's clock starts when its worker first reports
             self.progress.update(self.tasks[name], completed=self.done[name])

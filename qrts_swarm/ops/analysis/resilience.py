@@ -40,7 +40,8 @@ from pathlib import Path
 from typing import Any
 
 from qrts_swarm.engine import rundir
-from qrts_swarm.ops.analysis.experiments import JOBS, RunSpec, estimate_wall_s, run_resumable
+from qrts_swarm.ops.analysis import executors
+from qrts_swarm.ops.analysis.experiments import JOBS, RunSpec, estimate_wall_s, run_jobs, run_resumable
 from qrts_swarm.ops.analysis.study import REPRODUCTION_ARM, arm_file, log_invocation, median_iteration, _ratio, _spread
 
 RESILIENCE_SCHEMA = "qrts-swarm/resilience/1"
@@ -168,8 +169,19 @@ def run_bus(spec: dict[str, Any], protocol: ResilienceProtocol) -> dict[str, Any
             "deadline_misses": bus["deadline_misses"], "agents_missed": sum(a.get("missed", 0) for a in agents)}
 
 
-def run_bus_resumable(protocol: ResilienceProtocol, run_dir: Path, progress: bool) -> dict[str, dict[str, Any]]:
-    results = {}
+def run_bus_recorded(spec: dict[str, Any], protocol: ResilienceProtocol) -> dict[str, Any]:
+    """run_bus's result with the protocol it ran, which decides whether a later invocation may reuse it."""
+    return {**run_bus(spec, protocol), "protocol": dataclasses.asdict(protocol)}
+
+
+def bus_processes(spec: dict[str, Any], protocol: ResilienceProtocol) -> int:
+    """The processes of one bus run, the CPUs it reserves: launcher, router, world, agents, the coordinator."""
+    return 3 + protocol.bus_agents + (spec["aggregation"] == "coordinator")
+
+
+def run_bus_resumable(protocol: ResilienceProtocol, run_dir: Path, progress: bool,
+                      executor: executors.Executor | None = None) -> dict[str, dict[str, Any]]:
+    results, fresh = {}, []
     for spec in bus_runs(protocol):
         path = run_dir / f"{spec['name']}.json"
         try:
@@ -179,27 +191,27 @@ def run_bus_resumable(protocol: ResilienceProtocol, run_dir: Path, progress: boo
                 continue
         except (OSError, ValueError):
             pass
-        result = {**run_bus(spec, protocol), "protocol": dataclasses.asdict(protocol)}
-        rundir.write_json(path, result)
-        results[spec["name"]] = result
-        if not progress:
-            print(f"{time.strftime('%H:%M:%S')} done {spec['name']} ({result['bus_ticks_per_s']} ticks/s, "
-                  f"tables equal: {result['tables_equal']})", flush=True)
-    return results
+        fresh.append(executors.Job(spec["name"], run_bus_recorded, (spec, protocol), 2 * protocol.bus_iterations,
+                                   cpus=bus_processes(spec, protocol)))  # one node holds the whole bus run
+    results.update(run_jobs(fresh, executor or executors.LocalExecutor(JOBS), progress, run_dir,
+                            note=lambda r: f"{r['bus_ticks_per_s']} ticks/s, tables equal: {r['tables_equal']}"))
+    return {spec["name"]: results[spec["name"]] for spec in bus_runs(protocol)}
 
 
 # ---- the whole command -------------------------------------------------------------------------
 
 def run_resilience(out: Path, *, quick: bool = False, jobs: int = JOBS, progress: bool = True,
-                   command: str = "") -> dict[str, Any]:
+                   command: str = "", executor: executors.Executor | None = None) -> dict[str, Any]:
     """Run (or resume) the in-process grid and the bus runs into <out>/runs/, then write <out>/results.json."""
     protocol = QUICK if quick else FULL
     start = time.perf_counter()
-    run_results, reused = run_resumable(plan(protocol), out / "runs", jobs, progress)
-    bus = run_bus_resumable(protocol, out / "runs", progress)
+    executor = executor or executors.LocalExecutor(jobs)
+    run_results, reused = run_resumable(plan(protocol), out / "runs", jobs, progress, executor=executor)
+    bus = run_bus_resumable(protocol, out / "runs", progress, executor)
     wall_s = time.perf_counter() - start
     results = assemble(run_results, bus, protocol, quick=quick, jobs=jobs, wall_s=wall_s, command=command)
     results["reused_runs"] = reused
+    results["executor"] = executor.describe()
     results["invocations"] = log_invocation(out / "invocations.json", command, wall_s,
                                             sorted(set(run_results) - set(reused)))
     out.mkdir(parents=True, exist_ok=True)

@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from qrts_swarm.engine import rundir
+from qrts_swarm.ops.analysis import executors
 from qrts_swarm.ops.analysis.experiments import JOBS, PAPER, RunSpec, estimate_wall_s, run_resumable
 
 STUDY_SCHEMA = "qrts-swarm/study/1"
@@ -111,17 +112,19 @@ def plan(protocol: StudyProtocol) -> list[RunSpec]:
 
 
 def run_study(out: Path, *, quick: bool = False, jobs: int = JOBS, progress: bool = True,
-              command: str = "") -> dict[str, Any]:
+              command: str = "", executor: executors.Executor | None = None) -> dict[str, Any]:
     """Run (or resume) the grid into <out>/runs/, then write <out>/results.json and the figures."""
     from qrts_swarm.ops.analysis import figures
 
     protocol = QUICK if quick else FULL
     runs = plan(protocol)
     start = time.perf_counter()
-    run_results, reused = run_resumable(runs, out / "runs", jobs, progress)
+    executor = executor or executors.LocalExecutor(jobs)
+    run_results, reused = run_resumable(runs, out / "runs", jobs, progress, executor=executor)
     wall_s = time.perf_counter() - start
     results = assemble(run_results, protocol, quick=quick, jobs=jobs, wall_s=wall_s, command=command)
     results["reused_runs"] = reused
+    results["executor"] = executor.describe()
     results["invocations"] = log_invocation(out / "invocations.json", command, wall_s,
                                              sorted(set(run_results) - set(reused)))
     out.mkdir(parents=True, exist_ok=True)
