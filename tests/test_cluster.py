@@ -1,10 +1,11 @@
 """`--executor ray` on a real Ray cluster that this module starts as its own processes (`ray start --head
 --block`, 2 CPUs, a temporary directory, free ports, its own token) and stops in a `finally`: the --quick
 study through --address against the local pool run by run, a Ray worker killed with SIGKILL mid-run,
-Ctrl-C, progress from the workers, and the flags' one-line errors."""
+Ctrl-C, progress from the workers, and the one-line errors (flags, a wrong token, an address that is not Ray)."""
 
 from __future__ import annotations
 
+import http.server
 import json
 import os
 import secrets
@@ -14,6 +15,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -231,6 +233,14 @@ def test_the_workers_progress_reaches_the_driver(cluster, monkeypatch):
         assert any(0 < tick < job.ticks for tick in seen[job.name]), seen
 
 
+def test_a_driver_without_the_clusters_token_is_one_line_and_exit_2(cluster, tmp_path):
+    (tmp_path / "wrong_token").write_text(secrets.token_hex(32))
+    done = _study(tmp_path / "study", *_ray_flags(cluster),
+                  env={**cluster.env, "RAY_AUTH_TOKEN_PATH": str(tmp_path / "wrong_token")})
+    assert done.returncode == 2 and f"--address {cluster.address}: Ray could not connect" in done.stderr, done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1 and not (tmp_path / "study").exists()
+
+
 @pytest.mark.parametrize("flags, message", [
     (("--executor", "ray", "--address", "no-port"), "use HOST:PORT"),
     (("--executor", "ray", "--address", f"127.0.0.1:{_free_port()}"), "no Ray head answers there"),
@@ -241,6 +251,20 @@ def test_a_bad_address_is_one_line_and_exit_2(flags, message, tmp_path):
     done = _study(tmp_path / "study", *flags)
     assert done.returncode == 2 and message in done.stderr, done.stderr
     assert len(done.stderr.strip().splitlines()) == 1 and not (tmp_path / "study").exists()
+
+
+def test_an_address_where_something_else_answers_is_one_line_and_exit_2(tmp_path):
+    _ray_or_skip()
+    server = http.server.HTTPServer(("127.0.0.1", 0), http.server.BaseHTTPRequestHandler)  # answers, not gRPC
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        started = time.monotonic()
+        done = _study(tmp_path / "study", "--executor", "ray", "--address", f"127.0.0.1:{server.server_port}")
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert done.returncode == 2 and "not a Ray head" in done.stderr, done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1 and time.monotonic() - started < 60  # ray.init alone: minutes
 
 
 def test_ray_missing_is_one_line_naming_the_extra(tmp_path):

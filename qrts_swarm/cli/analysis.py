@@ -25,7 +25,8 @@ def experiment() -> None:
 
 def _jobs_option(f):
     return click.option("--jobs", type=int, default=ops.JOBS, show_default=True,
-                        help="Worker processes (one core each).")(f)
+                        help="Worker processes (one core each); with --executor ray, the CPUs of a Ray started for "
+                             "this command (a cluster's own CPUs decide).")(f)
 
 
 def _executor_options(f):

@@ -20,12 +20,14 @@ still pending or running (their workers are killed) before the driver disconnect
 from __future__ import annotations
 
 import concurrent.futures as futures
+import contextlib
 import logging
 import multiprocessing
 import os
 import queue as queue_module
 import socket
-from contextlib import AbstractContextManager
+import sys
+import tempfile
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Protocol
 
@@ -36,6 +38,8 @@ THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")  # 
 RETRIES = 3  # times Ray runs a task again after its worker process or node died (Ray's own default, stated)
 POLL_S = 0.25  # how often the driver collects finished runs and the workers' progress
 PROBE_TIMEOUT_S = 5.0  # ray.init waits minutes on an address nothing answers at: look first
+HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"  # and an empty SETTINGS
+HTTP2_SETTINGS = 0x4  # the frame type a gRPC server's first frame has
 
 
 class ExecutorError(RuntimeError):
@@ -88,7 +92,7 @@ def report(name: str, tick: int) -> None:
 
 # ---- local: a pool of spawned processes on this machine ----------------------------------------
 
-class LocalExecutor(AbstractContextManager):
+class LocalExecutor(contextlib.AbstractContextManager):
     """`jobs` spawned worker processes on this machine, runs started in the order given (largest first)."""
 
     kind = "local"
@@ -176,7 +180,49 @@ def parse_address(address: str) -> tuple[str, int]:
     return host.strip("[]"), int(port)
 
 
-class RayExecutor(AbstractContextManager):
+def probe_head(address: str) -> None:
+    """One bounded look at a Ray head before ray.init, which retries for minutes on a port that is closed or
+    is not Ray's: the head's GCS is a gRPC server, so it answers HTTP/2's client preface with a SETTINGS
+    frame (RFC 9113, 3.4). ExecutorError (one line) if nothing, or something else, answers."""
+    host, port = parse_address(address)
+    try:
+        with socket.create_connection((host, port), timeout=PROBE_TIMEOUT_S) as conn:
+            if os.environ.get("RAY_USE_TLS", "0").lower() in ("1", "true"):
+                return  # a TLS head waits for a TLS handshake first: ray.init does that one
+            conn.sendall(HTTP2_PREFACE)
+            answer = b""
+            while len(answer) < 9 and (chunk := conn.recv(9 - len(answer))):
+                answer += chunk
+    except OSError as exc:
+        raise ExecutorError(f"--address {address}: no Ray head answers there ({exc.strerror or exc}); start one "
+                            f"with `ray start --head --port {port}` or pass its address") from None
+    if len(answer) < 9 or answer[3] != HTTP2_SETTINGS:
+        raise ExecutorError(f"--address {address}: something answers there but it is not a Ray head (no gRPC); "
+                            "pass the port `ray start --head --port PORT` was given")
+
+
+@contextlib.contextmanager
+def _native_stderr_held() -> Iterator[None]:
+    """Ray's C++ core writes its connection warnings straight to file descriptor 2: held here, and written
+    out only if connecting succeeds, so a failed connection is our one line."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        connected = False
+        try:
+            yield
+            connected = True
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            if connected:
+                held.seek(0)
+                os.write(2, held.read())
+
+
+class RayExecutor(contextlib.AbstractContextManager):
     """A Ray cluster: at `address` (HOST:PORT), else RAY_ADDRESS's, else a Ray started for this command with
     `jobs` CPUs. Connects at once, so a missing Ray or a bad address is an ExecutorError before any run."""
 
@@ -189,18 +235,14 @@ class RayExecutor(AbstractContextManager):
             raise ExecutorError("--executor ray: Ray is not installed; pip install 'qrts-swarm[cluster]'") from None
         self._ray, self.address = ray, address
         if address:
-            host, port = parse_address(address)
-            try:
-                socket.create_connection((host, port), timeout=PROBE_TIMEOUT_S).close()
-            except OSError as exc:
-                raise ExecutorError(f"--address {address}: no Ray head answers there ({exc.strerror or exc}); "
-                                    f"start one with `ray start --head --port {port}` or pass its address") from None
+            probe_head(address)
         options: dict[str, Any] = {"logging_level": logging.WARNING, "log_to_driver": False,
                                    "runtime_env": {"env_vars": {var: "1" for var in THREAD_VARS}}}
         if not address and not os.environ.get("RAY_ADDRESS"):
             options.update(num_cpus=max(1, jobs), include_dashboard=False)  # a Ray of its own, for this command
         try:
-            ray.init(address=address or None, **options)
+            with _native_stderr_held():
+                ray.init(address=address or None, **options)
         except (ConnectionError, RuntimeError, ValueError) as exc:  # AuthenticationError is a ConnectionError
             raise ExecutorError(f"--address {address or os.environ.get('RAY_ADDRESS', '(a local Ray)')}: Ray "
                                 f"could not connect: {' '.join(str(exc).split())}") from None
