@@ -33,9 +33,9 @@ def _ray_or_skip() -> None:
     try:
         import ray  # noqa: F401
     except ImportError:
-        if os.environ.get("CI"):  # CI installs the cluster extra: these tests must run there, not skip
-            pytest.fail("Ray is not installed: pip install -e '.[test,cluster]'")
-        pytest.skip("Ray is not installed (pip install -e '.[test,cluster]')")
+        if os.environ.get("CI"):  # the test extra brings Ray: in CI these tests must run, not skip
+            pytest.fail("Ray is not installed: pip install -e '.[test]'")
+        pytest.skip("Ray is not installed (pip install -e '.[test]')")
 
 
 def _free_port() -> int:

@@ -137,6 +137,18 @@ def test_world_snapshot_round_trips_exactly_as_json(tmp_path):
     assert world_record.load_snapshot(tmp_path, "another-run", world_record.Record()) is None
 
 
+def test_each_start_of_the_world_is_counted_on_disk_per_run(tmp_path, caplog):
+    """A restarted world replays tick numbers: its start number, counted before it ticks, orders the run's rows."""
+    from qrts_swarm.nodes import world_record
+    assert [world_record.count_start(tmp_path, "run1") for _ in range(3)] == [0, 1, 2]
+    assert world_record.count_start(tmp_path, "run2") == 0  # another run's count is not this one's
+    assert world_record.count_start(None, "run1") == 0  # no run directory: the world cannot resume
+    (world_record.snapshot_dir(tmp_path) / world_record.STARTS_FILE).write_bytes(b"[1, 2")
+    with caplog.at_level(logging.WARNING):
+        assert world_record.count_start(tmp_path, "run1") == 0
+    assert "cannot read" in caplog.text and world_record.count_start(tmp_path, "run1") == 1
+
+
 @pytest.mark.parametrize("content", [b"\x80\x04pickled", "wrong-typed poses", b'{"schema": "qrts-swarm/world-snapshot/2"',
                                      b"[1, 2]"], ids=["pickle", "wrong-typed", "truncated", "not-a-map"])
 def test_a_corrupt_world_snapshot_is_one_warning_and_a_fresh_start(tmp_path, caplog, content):

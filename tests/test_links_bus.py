@@ -18,13 +18,13 @@ from qrts_swarm.bus import Bus, Inbox, SessionOptions, keys
 from qrts_swarm.bus.codec import Rejected, decode, encode
 from qrts_swarm.bus.membership import Membership
 from qrts_swarm.bus.session import free_port, loopback_endpoint
-from qrts_swarm.core.config import Config, LinkConfig, RobotConfig
+from qrts_swarm.core.config import Config, LearningConfig, LinkConfig, RobotConfig
 from qrts_swarm.core.state import N_STATES
 from qrts_swarm.engine import rundir
 from qrts_swarm.engine.train import train
 from qrts_swarm.nodes.lockstep import Lockstep
 from qrts_swarm.nodes.run_config import run_q_bound
-from qrts_swarm.nodes.sharing import create_share, subscribe_ticks_and_rows
+from qrts_swarm.nodes.sharing import create_share, row_stamp, subscribe_ticks_and_rows
 from processes import processes_with  # tests/processes.py
 
 pytestmark = pytest.mark.timeout(120)
@@ -32,7 +32,8 @@ pytestmark = pytest.mark.timeout(120)
 
 def _bus_run(out: Path, cfg: Config, *extra: str) -> dict:
     config = out.parent / f"{out.name}.json"
-    rundir.write_json(config, {"aggregation": cfg.aggregation, "links": cfg.to_dict()["links"]})
+    rundir.write_json(config, {"aggregation": cfg.aggregation, "links": cfg.to_dict()["links"],
+                               "learning": cfg.to_dict()["learning"]})
     try:
         done = subprocess.run([sys.executable, "-m", "qrts_swarm", "run", "--engine", "bus", "--config", str(config),
                                "--agents", str(cfg.agents), "--episodes", str(cfg.episodes), "--iterations",
@@ -56,7 +57,9 @@ SCHEDULES = {
     "relay, 30 % loss, 0.5 m range and a partition": Config(aggregation="relay", links=LinkConfig(
         loss=0.3, comm_range=0.5, partitions=({"from": 50, "until": 200, "groups": [[0], [1, 2]]},))),
     "coordinator, delay 2": Config(aggregation="coordinator", links=LinkConfig(delay=2)),
-    "relay, delay 1, staleness 2, 20 % loss": Config(aggregation="relay", links=LinkConfig(delay=1, staleness=2, loss=0.2)),
+    # epsilon 0.8 (the text's arm): at the default 0.2 these 300 ticks learn what lossless ones do (measured)
+    "relay, delay 1, staleness 2, 20 % loss": Config(aggregation="relay", links=LinkConfig(delay=1, staleness=2, loss=0.2),
+                                                      learning=LearningConfig(epsilon=0.8)),
     # staleness 1: the rows ride the world's next tick (nodes/sharing.carries_rows)
     "coordinator, staleness 1, 30 % loss": Config(aggregation="coordinator", links=LinkConfig(staleness=1, loss=0.3)),
     "p2p, staleness 1, 0.5 m range": Config(aggregation="p2p", links=LinkConfig(staleness=1, comm_range=0.5)),
@@ -115,7 +118,7 @@ def _rows(bound: float, **relay) -> dict:
 
 def _relay(origins, states, values, ticks) -> dict:
     return dict(relay_origins=origins, relay_states=np.array(states), relay_values=np.array(values, dtype=float),
-                relay_ticks=np.array(ticks))
+                relay_starts=np.zeros(len(ticks), dtype=np.int64), relay_ticks=np.array(ticks))
 
 
 def test_relayed_rows_beyond_the_q_bound_are_refused_by_the_codec(relay_share):
@@ -149,6 +152,34 @@ def test_forged_relayed_rows_are_counted_and_cannot_outlive_the_origins_next_row
     share.apply(_rows(bound, **_relay(["a2"], [4], [[-bound, 0, 0]], [8])), True)  # the forgery again: older now
     share.swarm.refresh()
     assert share.view[4, 0] == 0.5
+
+
+def test_after_a_world_restart_rows_of_the_new_start_win_though_its_ticks_are_smaller(relay_share):
+    """A restarted world replays tick numbers from its snapshot: a row of the new start at tick 5 is newer than one of
+    the old start at tick 10, and a relayed copy of the old row, or the old row late, cannot replace it (before the
+    world counted its starts, the old tick won and the new row was dropped: knowledge lost under chaos)."""
+    cfg, bus, share, q = relay_share
+    bound = run_q_bound(cfg)
+
+    def rows(tick: int, start: int, value: float, **relay) -> dict:
+        message = dict(tick=tick, start=start, agent="a1", states=np.array([3]), values=np.array([[value, 0, 0]]))
+        return decode("q_rows", encode("q_rows", **message, **relay), key_id="a1", q_bound=bound)
+
+    share.apply(rows(10, 0, 1.0), True)
+    share.begin({"tick": 5, "start": 1, "agents": ["a0", "a1", "a2"]}, Lockstep(Inbox(), share.membership,
+                                                                                  threading.Event(), 0.1))
+    share.apply(rows(5, 1, 2.0), True)
+    share.apply(rows(10, 0, 1.0), True)  # the old start's row, late
+    stale = _relay(["a1"], [3], [[1.0, 0, 0]], [10])  # a2 forwards a1's row of the old start
+    share.apply(decode("q_rows", encode("q_rows", tick=6, start=1, agent="a2", states=np.zeros(0, dtype=np.int64),
+                                        values=np.zeros((0, 3)), **stale), key_id="a2", q_bound=bound), True)
+    share.swarm.refresh()
+    assert share.swarm.table_of("a1")[3, 0] == 2.0 and share.view[3, 0] == 2.0
+    q[0, 7] = (0.5, 0, 0)
+    share.send_own(6, np.array([7]))  # what it sends, and relays of others, carry the new start
+    stamps, index = share.swarm.stamps, share.swarm.index
+    assert stamps[index["a1"], 3] == row_stamp(1, 5) and stamps[index["a0"], 7] == row_stamp(1, 6)
+    assert bus.stats()["rejected"] == {}
 
 
 def _wait_matched(bus: Bus, key: str) -> None:
@@ -196,7 +227,8 @@ def test_rows_a_tick_cannot_carry_reach_the_agents_before_it_at_256_relay_agents
         swept = rng.uniform(-bound, bound, (n, 3))  # each origin's row of state 4 (tick 4's sweep), of tick 3, all relay
         carrier.payloads = [encode("q_rows", tick=4, agent=f"a{k}", states=np.array([5 + k % 150]), values=own[k:k + 1],
                                    relay_origins=members[1:], relay_states=np.full(n - 1, 4), relay_values=swept[1:],
-                                   relay_ticks=np.full(n - 1, 3)) for k in range(1, n)]
+                                   relay_starts=np.zeros(n - 1, dtype=np.int64), relay_ticks=np.full(n - 1, 3))
+                             for k in range(1, n)]
         total = sum(map(len, carrier.payloads))
         carried = carrier.take()
         assert sum(map(len, carried)) <= world.CARRY_BUDGET < total and carrier.payloads == []

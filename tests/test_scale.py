@@ -89,7 +89,7 @@ def test_a_relay_agent_holding_rows_of_300_members_sends_them_all(tmp_path):
         origin = np.array([members.index(o) for o in message["relay_origins"]])
         slot = np.searchsorted(rows, message["relay_states"])
         np.testing.assert_array_equal(message["relay_values"], values[origin, slot])
-        assert (message["relay_ticks"] == 8).all()
+        assert (message["relay_ticks"] == 8).all() and (message["relay_starts"] == 0).all()
     finally:
         peer.close()
         sender.close()

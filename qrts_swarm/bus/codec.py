@@ -32,7 +32,7 @@ from qrts_swarm.core.state import N_ACTIONS, N_STATES  # 162 states, actions 0 r
 SCHEMA_VERSION = 1
 MAX_PAYLOAD_BYTES = 1 << 20  # 1 MiB; a tick of 50 robots with in_range is ~6 KiB, of 256 ~80 KiB
 # Items of one list (ids, carried payloads) at most, a cap on a forged list's per-item checks: a robot takes ~64
-# bytes of a tick, a relayed row ~41 of a q_rows, a carried message 100 or more, so MAX_PAYLOAD_BYTES binds first
+# bytes of a tick, a relayed row ~45 of a q_rows, a carried message 100 or more, so MAX_PAYLOAD_BYTES binds first
 MAX_AGENTS = MAX_PAYLOAD_BYTES // 16
 MAX_INT = 2**62
 Q_BOUND_SLACK = 1e-9  # relative: eqs. 1-2 keep |Q| <= |r|max/(1-gamma) exactly, up to rounding
@@ -93,6 +93,8 @@ class Schema:
 
 
 _TICK = Spec("int", 0, MAX_INT)
+# which start of the world a tick (and what answers it) is of: ticks replay from a snapshot after a restart
+_START = Spec("int", 0, MAX_INT, optional=True)
 _OP = re.compile(r"[a-z][a-z0-9_]{0,31}")
 _FREE_FIELD = re.compile(r"[a-z][a-z0-9_]{0,63}")
 _STATES = Spec("array", 0, N_STATES - 1, shape=("k",), dtype="<i4", unique=True)
@@ -101,6 +103,7 @@ _VALUES = Spec("array", shape=("k", N_ACTIONS), dtype="<f8", q_bounded=True)
 SCHEMAS: dict[str, Schema] = {
     "tick": Schema({
         "tick": _TICK,
+        "start": _START,
         "episode": Spec("int", 0, MAX_INT),
         "training": Spec("bool"),
         "agents": Spec("ids", length="N", unique=True),
@@ -121,14 +124,16 @@ SCHEMAS: dict[str, Schema] = {
     }, id_field="agent"),
     "q_rows": Schema({
         "tick": _TICK,
+        "start": _START,
         "agent": Spec("id"),
         "states": _STATES,
         "values": _VALUES,
         # aggregation "relay": rows of other agents' tables the sender forwards, each with its origin agent
-        # and origin tick (all four or none; docs/bus.md)
+        # and the world start and tick its origin made it at (all five or none; docs/bus.md)
         "relay_origins": Spec("ids", length="r", optional=True),
         "relay_states": Spec("array", 0, N_STATES - 1, shape=("r",), dtype="<i4", optional=True),
         "relay_values": Spec("array", shape=("r", N_ACTIONS), dtype="<f8", q_bounded=True, optional=True),
+        "relay_starts": Spec("array", 0, 2**31 - 1, shape=("r",), dtype="<i4", optional=True),
         "relay_ticks": Spec("array", 0, MAX_INT, shape=("r",), dtype="<i8", optional=True),
     }, id_field="agent"),
     "qsw_rows": Schema({
@@ -139,6 +144,7 @@ SCHEMAS: dict[str, Schema] = {
     }),
     "table": Schema({
         "tick": _TICK,
+        "start": _START,
         "owner": Spec("id"),
         "q": Spec("array", shape=(N_STATES, N_ACTIONS), dtype="<f8", q_bounded=True),
     }, id_field="owner"),

@@ -11,7 +11,8 @@ A command line builds them from the values of the five options below with `Sessi
 
 Options (and what they map to in the Zenoh config; the same in every node):
     --mode peer|client|router        mode                        (default peer)
-    --connect ENDPOINT (repeatable)  connect/endpoints           (a peer: connect/exit_on_failure, fails after 3 s)
+    --connect ENDPOINT (repeatable)  connect/endpoints           (a peer: connect/exit_on_failure, fails after 3 s;
+                                                                 a lost link is retried every 0.1 s, doubling to 0.5 s)
     --listen ENDPOINT (repeatable)   listen/endpoints            (default: none; a router gets tcp/127.0.0.1:7447)
     --zenoh-config FILE              a JSON5 Zenoh config used as the base; the options above override it
     --lease-ms MS                    transport/link/tx/lease     (default 1000: a SIGSTOPped peer is dropped in ~1 s)
@@ -37,6 +38,7 @@ from typing import Callable, Sequence
 import zenoh
 
 MODES = ("peer", "client", "router")
+CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2.0}
 DEFAULT_LEASE_MS = 1000
 DEFAULT_ROUTER_PORT = 7447
 PEER_CONNECT_TIMEOUT_MS = 3000  # a peer whose --connect endpoint does not answer in this long fails to open
@@ -167,6 +169,10 @@ def build_config(opts: SessionOptions) -> zenoh.Config:
         config.insert_json5("connect/exit_on_failure", "true")
         if _config_value(config, "connect/timeout_ms") is None:
             config.insert_json5("connect/timeout_ms", str(PEER_CONNECT_TIMEOUT_MS))
+    if connect and _config_value(config, "connect/retry") is None:
+        # Zenoh's default retries a lost link after 1, 2 then every 4 s: a restarted router went unused for up to
+        # 4 s (docs/operations.md)
+        config.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     if not opts.config_file:  # (a config file's setting, or Zenoh's default, stands)
         # Our payloads are < 10 KB and never use an SHM provider; with Zenoh's defaults a node grew by
         # 15-25 MB on its first queries (docs/performance.md, bus_memory).

@@ -20,7 +20,6 @@ import click
 from qrts_swarm.bus.session import DEFAULT_LEASE_MS, MODES, BusError, SessionOptions
 from qrts_swarm.cli.common import fail, read_json
 from qrts_swarm.core.config import Config, ConfigError
-from qrts_swarm.core.tracks import TrackError, get_track
 
 # The Config fields that are flags: parameter name -> the section holding it (None: Config itself).
 FLAG_SECTIONS: dict[str, str | None] = {}
@@ -69,6 +68,8 @@ def load_config(config_file: str | None, flags: dict[str, Any]) -> Config:
     for name, value in flags.items():
         if value is not None:
             given.setdefault(FLAG_SECTIONS[name], {})[name] = value
+    from qrts_swarm.core.tracks import TrackError, get_track  # here: numba's import is too slow for the router's start
+
     try:
         cfg = Config.from_dict(data)
         sections = {section: dataclasses.replace(getattr(cfg, section), **values)

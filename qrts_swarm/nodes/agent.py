@@ -64,12 +64,12 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
             membership.wait_for("coordinator", 1, timeout=START_WAIT_S)
         q_init, source, table_tick, q_swarm, peers = _warm_start(bus, cfg, agent_id, out)
         learners = Learners(cfg, [agent_index(agent_id)], cfg.seed, q_init=q_init)
-        q_own, position = learners.q_local[0], {"tick": table_tick}
+        q_own, position = learners.q_local[0], {"tick": table_tick, "start": 0}  # start: the world's (bus.md)
         bus.serve(keys.q_table(run_id, agent_id), "table",
-                  lambda: {"tick": position["tick"], "owner": agent_id, "q": q_own.copy()})
+                  lambda: {**position, "owner": agent_id, "q": q_own.copy()})
         share = create_share(cfg, bus, membership, agent_id, learners.q_local, q_swarm, peers)
         bus.serve(keys.q_view(run_id, agent_id), "table",
-                  lambda: {"tick": position["tick"], "owner": agent_id, "q": np.array(share.view).reshape(-1, 3)})
+                  lambda: {**position, "owner": agent_id, "q": np.array(share.view).reshape(-1, 3)})
         bus.declare_token()
 
         def save(tick: int, why: str) -> None:
@@ -113,7 +113,7 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
             bus.put(act_key, "act", tick=t, agent=agent_id, action=action, reward=float(learners.rewards[0]))
             if acts_first:
                 share.wait_rows(lockstep, t, acted=True)
-            ticks_done, position["tick"] = ticks_done + 1, t + 1
+            ticks_done, position = ticks_done + 1, {"tick": t + 1, "start": share.start}  # one swap: queries read it
             if checkpoint_every and ticks_done % checkpoint_every == 0:
                 save(t + 1, "periodic")
             metrics.tick(t, message["training"])

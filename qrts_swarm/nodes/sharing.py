@@ -10,8 +10,9 @@
 
 coordinator: the view is Q_sw as the coordinator's `qsw_rows` set it. p2p: eq. 3 over every live
 listed peer's `q_rows` (within comm_range when the tick carries `in_range`). relay: p2p whose `q_rows`
-also forward rows of other agents' tables, each with its origin and origin tick (the newest per origin
-and state is kept). independent: Q' = Q_i, plain Q-learning, nothing to wait for.
+also forward rows of other agents' tables, each with its origin and the world start and tick its origin made
+it at (the newest per origin and state is kept: a later start of the world, then a later tick, since a
+restarted world replays tick numbers). independent: Q' = Q_i, plain Q-learning, nothing to wait for.
 The link model (core/links.py) is the in-process engine's (engine/swarm_views.py): a row message it
 drops is ignored when it arrives and never waited for, and rows of tick u are used at tick u + lag.
 With links.staleness K > 0 the rows of tick t come carried inside the world's tick t + 1 (`carries_rows`:
@@ -39,7 +40,14 @@ from qrts_swarm.nodes.run_config import agent_index, from_member
 RESYNC_EVERY_S = 1.0  # how often the rows of missed row messages are re-fetched by query
 STALE_GRACE_S = 0.1  # staleness K > 0: how long a row may be late after its K ticks before it is skipped
 NO_ROWS = np.zeros(0, dtype=np.int64)
-RELAY_FIELDS = ("relay_origins", "relay_states", "relay_values", "relay_ticks")
+RELAY_FIELDS = ("relay_origins", "relay_states", "relay_values", "relay_starts", "relay_ticks")
+TICK_SPAN = 2**32  # a row's stamp is start * TICK_SPAN + tick (a run has fewer ticks), so one int orders them
+
+
+def row_stamp(start, tick):
+    """The order of rows over the whole run: a later start of the world first (it replays tick numbers), then a later
+    tick. Scalars or arrays (int64: a decoded `relay_starts` is int32)."""
+    return np.asarray(start, dtype=np.int64) * TICK_SPAN + np.asarray(tick, dtype=np.int64)
 
 
 class _Share:
@@ -52,11 +60,13 @@ class _Share:
         self.rows_key = keys.q_rows(bus.run_id, agent_id)
         bus.publisher(self.rows_key)
         self.resyncs = self.skipped = 0
+        self.start = 0  # the world's start this agent ticks in (the tick's `start`)
         self._last_resync = time.monotonic()
         self._skipped_at: int | None = None  # the tick of the oldest row skipped since the last resync
 
     def send_own(self, tick: int, states: np.ndarray) -> None:
-        self.bus.put(self.rows_key, "q_rows", tick=tick, agent=self.agent_id, states=states, values=self.q_own[states])
+        self.bus.put(self.rows_key, "q_rows", tick=tick, start=self.start, agent=self.agent_id, states=states,
+                     values=self.q_own[states])
 
     def resync_if_due(self, lockstep: Lockstep) -> None:
         now = time.monotonic()
@@ -68,6 +78,7 @@ class _Share:
             self._resync(lockstep)
 
     def begin(self, message: dict[str, Any], lockstep: Lockstep) -> None:
+        self.start = message.get("start", 0)
         lockstep.apply_kept(message["tick"] - 1 - self.lag, self.apply)
 
     def apply(self, message: dict[str, Any], on_time: bool) -> bool:
@@ -137,7 +148,7 @@ class _TickPeers:
 class PeerShare(_Share):
     """The view is eq. 3 over the rows heard of every agent's table (and this agent's own); `relay`: the
     messages also forward rows heard of others, and the newest row per (origin, state) is kept
-    (`swarm.stamps`: the origin tick of each row held, -1 for a start table)."""
+    (`swarm.stamps`: the row_stamp of each row held, -1 for a start table)."""
 
     def __init__(self, cfg: Config, bus: Bus, membership: Membership, agent_id: str, q_own: np.ndarray,
                  peers: dict[str, np.ndarray]):
@@ -154,11 +165,9 @@ class PeerShare(_Share):
         self.world_restarts = 0
 
     def begin(self, message: dict[str, Any], lockstep: Lockstep) -> None:
-        if lockstep.restarts != self.world_restarts:  # ticks replay from the world's snapshot: newer rows may
-            self.world_restarts = lockstep.restarts   # carry smaller ticks, so every held row may be replaced
-            self.swarm.stamps[:] = -1
+        if lockstep.restarts != self.world_restarts:  # ticks replay from the world's snapshot: the members seen
+            self.world_restarts = lockstep.restarts   # at a tick number are of the world before
             self.at_tick.clear()
-            self.accepted.clear()
         t = message["tick"]
         peers = _TickPeers(message["agents"], None)
         if "in_range" in message:
@@ -184,13 +193,13 @@ class PeerShare(_Share):
             peers.delivered = self.links.delivered(senders, self.me, "q_rows", tick)
         return bool(peers.delivered[i])
 
-    def _take(self, origins: np.ndarray, states: np.ndarray, values: np.ndarray, origin_ticks: np.ndarray) -> None:
+    def _take(self, origins: np.ndarray, states: np.ndarray, values: np.ndarray, origin_stamps: np.ndarray) -> None:
         """Rows of the tables of `origins` (member indices, one per row), each kept only if newer than the one held."""
         stamps = self.swarm.stamps
-        newer = origin_ticks > stamps[origins, states]
+        newer = origin_stamps > stamps[origins, states]
         if newer.any():
-            origins, states, origin_ticks = origins[newer], states[newer], origin_ticks[newer]
-            stamps[origins, states] = origin_ticks
+            origins, states, origin_stamps = origins[newer], states[newer], origin_stamps[newer]
+            stamps[origins, states] = origin_stamps
             self.swarm.put_rows(origins, states, values[newer])
             if self.relay:
                 self.accepted.update((key, None) for key in zip(origins.tolist(), states.tolist()))
@@ -203,19 +212,19 @@ class PeerShare(_Share):
             return False
         relayed = [name in message for name in RELAY_FIELDS]
         if any(relayed) and not all(relayed):
-            self.bus.reject("missing_field", f"q_rows from {sender!r}: relay fields come all four or none")
+            self.bus.reject("missing_field", f"q_rows from {sender!r}: relay fields come all five or none")
             return False
         states = message["states"]
         if states.size:  # a member whose rows come first joins here (it holds no rows: every row is newer)
             sender_rows = np.full(states.size, self.swarm.add(sender))
-            self._take(sender_rows, states, message["values"], np.full(states.size, tick))
+            self._take(sender_rows, states, message["values"], np.full(states.size, self._stamp_of(message)))
         if all(relayed) and self.relay:
             self._take_relayed(sender, message)
         return True
 
     def _take_relayed(self, sender: str, message: dict[str, Any]) -> None:
-        origins, ticks = message["relay_origins"], message["relay_ticks"]
-        if ticks.size and ticks.max() > message["tick"]:
+        origins, stamps = message["relay_origins"], self._stamp(message["relay_starts"], message["relay_ticks"])
+        if stamps.size and (stamps.max() > self._stamp_of(message) or message["relay_ticks"].max() >= TICK_SPAN):
             self.bus.reject("future_tick", f"q_rows from {sender!r} relays a row newer than its own tick")
             return
         index = self.swarm.index
@@ -229,11 +238,20 @@ class PeerShare(_Share):
                     self.bus.reject("unknown_sender", f"q_rows from {sender!r} relays rows of {origin!r}, not a member")
             rows[unknown] = [index.get(origins[k], -1) for k in unknown]
         kept = (rows >= 0) & (rows != index[self.agent_id])  # this agent's own rows are never overwritten
-        self._take(rows[kept], message["relay_states"][kept], message["relay_values"][kept], ticks[kept])
+        self._take(rows[kept], message["relay_states"][kept], message["relay_values"][kept], stamps[kept])
+
+    def _stamp(self, start, tick):
+        """row_stamp, with a start past this agent's taken as its own: a peer may see a restarted world first (its
+        rows then wait for the resync after the restart here), and a forged start must not outlive every row."""
+        return row_stamp(np.minimum(start, self.start), tick)
+
+    def _stamp_of(self, message: dict[str, Any]):
+        """The stamp of a tick-stamped message (a `q_rows`, or a `table` whose rows are older than its tick)."""
+        return self._stamp(message.get("start", 0), message["tick"])
 
     def send_own(self, tick: int, states: np.ndarray) -> None:
         self.swarm.set_rows(self.agent_id, states, self.q_own[states])
-        self.swarm.stamps[self.swarm.index[self.agent_id], states] = tick
+        self.swarm.stamps[self.swarm.index[self.agent_id], states] = row_stamp(self.start, tick)
         if not self.relay:
             return super().send_own(tick, states)
         sweep = tick % N_STATES  # every origin's row of one state in turn (engine/swarm_views.PeerViews._sweep)
@@ -242,11 +260,11 @@ class PeerShare(_Share):
         self.accepted.clear()
         origins = np.concatenate((accepted[:, 0], held))
         relay_states = np.concatenate((accepted[:, 1], np.full(held.size, sweep)))
-        ids = self.swarm.ids
-        self.bus.put(self.rows_key, "q_rows", tick=tick, agent=self.agent_id, states=states, values=self.q_own[states],
-                     relay_origins=[ids[o] for o in origins.tolist()], relay_states=relay_states,
-                     relay_values=self.swarm.tables[origins, relay_states],
-                     relay_ticks=self.swarm.stamps[origins, relay_states])
+        ids, stamps = self.swarm.ids, self.swarm.stamps[origins, relay_states]
+        self.bus.put(self.rows_key, "q_rows", tick=tick, start=self.start, agent=self.agent_id, states=states,
+                     values=self.q_own[states], relay_origins=[ids[o] for o in origins.tolist()],
+                     relay_states=relay_states, relay_values=self.swarm.tables[origins, relay_states],
+                     relay_starts=stamps // TICK_SPAN, relay_ticks=stamps % TICK_SPAN)
 
     def wait_rows(self, lockstep: Lockstep, tick: int, acted: bool) -> None:
         peers = self.at_tick.get(tick - self.lag)
@@ -264,7 +282,7 @@ class PeerShare(_Share):
             if m["owner"] in lockstep.unheard:
                 self.swarm.set_table(m["owner"], m["q"])
                 # its rows up to then: older relayed ones lose
-                self.swarm.stamps[self.swarm.index[m["owner"]]] = m["tick"] - 1
+                self.swarm.stamps[self.swarm.index[m["owner"]]] = self._stamp_of(m) - 1
                 lockstep.unheard.discard(m["owner"])
         self.swarm.refresh()
 

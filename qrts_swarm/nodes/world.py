@@ -13,6 +13,8 @@ rows since the last snapshot; equal neighbours are merged, so a run keeps a boun
 one when it ends) and then, atomically, <out>/world/snapshot.json (tick, episode, poses,
 rng state, robots, members, counters). A world started on a run directory holding a snapshot of the
 same run resumes from it: poses and tick of the snapshot, record rows up to it (nodes/world_record.py).
+Its ticks then replay tick numbers already seen, so each tick also says which `start` of the world it is of
+(counted in <out>/world/starts.json): (start, tick) orders the whole run.
 """
 
 from __future__ import annotations
@@ -35,8 +37,8 @@ from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S, Lockstep
 from qrts_swarm.nodes.run_config import CONFIG_REQUEST, agent_index, config_as_data, run_q_bound
 from qrts_swarm.nodes.runtime import NodeRuntime
 from qrts_swarm.nodes.sharing import STALE_GRACE_S, carries_rows
-from qrts_swarm.nodes.world_record import Record, chunk_files, load_snapshot, merge_chunks, save_snapshot, \
-    snapshot_dir
+from qrts_swarm.nodes.world_record import Record, chunk_files, count_start, load_snapshot, merge_chunks, \
+    save_snapshot, snapshot_dir
 
 log = logging.getLogger("qrts_swarm.nodes.world")
 REALTIME_HZ = 30.0
@@ -79,6 +81,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
         if not _wait_to_start(cfg, membership, node, start_timeout_s, resuming=snapshot is not None):
             return 0
         swarm = _Robots(cfg, membership, record, snapshot, bus)
+        start = count_start(out, run_id)  # every tick says which start of the world it is of
         if snapshot is not None:
             roster_changed.set()  # members that left while the world was down are dropped at the first tick
         world, tick = swarm.world, swarm.first_tick
@@ -99,6 +102,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             if (roster_changed.is_set() or swarm.seen_at) and swarm.update(membership, tick, roster_changed):
                 obs = world.observe()  # a robot was added
             fields, idx = swarm.tick_fields(cfg, obs, tick, episode)
+            fields["start"] = start
             if carrier is not None:
                 fields["carried"] = carrier.take()
             bus.tick_guard.advance(tick)  # acts outside the window around this tick are refused

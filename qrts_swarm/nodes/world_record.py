@@ -22,6 +22,7 @@ from qrts_swarm.engine.run import POSE_EVERY
 log = logging.getLogger("qrts_swarm.nodes.world_record")
 SNAPSHOT_SCHEMA = "qrts-swarm/world-snapshot/2"
 SNAPSHOT_FILE = "snapshot.json"
+STARTS_FILE = "starts.json"  # how many times the run's world started (count_start)
 TICK_ARRAYS = ("rewards", "inside", "avoiding", "present")  # the record's per-tick, per-robot arrays
 MAX_CHUNK_TICKS = 65_536  # no merge beyond: a merge is a pause of the loop, so it stays a few MB
 BLOCK_TICKS = 400 * POSE_EVERY  # the record grows by blocks of this many ticks (whole pose samples), never the run
@@ -50,6 +51,26 @@ def _widen(name: str, array: np.ndarray, width: int) -> np.ndarray:
 
 def snapshot_dir(out: Path) -> Path:
     return out / "world"
+
+
+def count_start(out: Path | None, run_id: str) -> int:
+    """This world's start number in the run (0: the first), counted in <out>/world/starts.json before the world
+    ticks: a restarted world counts its ticks from its snapshot again, so (start, tick) orders the whole run
+    where the tick alone does not. Without a run directory a world cannot resume: always 0."""
+    if out is None:
+        return 0
+    path = snapshot_dir(out) / STARTS_FILE
+    before = 0
+    try:
+        state = json.loads(path.read_bytes())
+        before = int(state["starts"]) if state.get("run_id") == run_id else 0
+    except FileNotFoundError:
+        pass
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:  # written atomically: not expected
+        log.warning("world: cannot read %s (%s); counting this start as the first", path, exc)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rundir.atomic_write_bytes(path, json.dumps({"run_id": run_id, "starts": before + 1}).encode())
+    return before
 
 
 def save_snapshot(out, run_id, record, since, tick, episode, iteration, swarm) -> None:

@@ -47,11 +47,15 @@ class Swarm:
         self.ops: Faults | None = None
         self.monitor: Monitor | None = None
         self.world_ticks = Inbox()
-        wait_until(lambda: (out / "run.json").exists(), 20, "run.json")
-        self.ops = wait_until(self._connect, 30, "the launcher on the bus", every=0.2)
-        self.monitor = Monitor(self.ops.ref, bus=self.ops.bus)
-        self.ops.bus.subscribe(keys.metrics(self.ops.ref.run_id, "world", "world"), "metrics",
-                               lambda _k, m: self.world_ticks(time.monotonic(), m["tick"]))  # (time, tick) pairs
+        try:
+            wait_until(lambda: (out / "run.json").exists(), 20, "run.json")
+            self.ops = wait_until(self._connect, 30, "the launcher on the bus", every=0.2)
+            self.monitor = Monitor(self.ops.ref, bus=self.ops.bus)
+            self.ops.bus.subscribe(keys.metrics(self.ops.ref.run_id, "world", "world"), "metrics",
+                                   lambda _k, m: self.world_ticks(time.monotonic(), m["tick"]))  # (time, tick) pairs
+        except BaseException:  # a launcher that never came up: its processes go too
+            self.close()
+            raise
 
     def _connect(self) -> Faults | None:
         try:
