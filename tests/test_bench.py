@@ -93,3 +93,19 @@ def test_tick_breakdown_phases_fit_in_the_tick_and_the_timers_are_removed():
         <= us["avoidance + robust certificate"]
     assert "world step" in bench.format_report({"machine": bench.machine_info(), "quick": True,
                                                 "benchmarks": {"tick_breakdown": result}})
+
+
+def test_scale_reports_each_swarm_beside_8_robots_on_one_site():
+    result = CliRunner().invoke(cli, ["bench", "--quick", "--json", "--only", "scale"])
+    assert result.exit_code == 0, result.output
+    cases = json.loads(result.output)["benchmarks"]["scale"]["cases"]
+    for aggregation in ("coordinator", "p2p"):
+        mine = [case for case in cases if case["aggregation"] == aggregation]
+        assert [(case["robots"], case["sites"]) for case in mine] == list(bench.SCALE_CASES)
+        assert mine[0]["ratio_to_8"] == 1.0 and mine[0]["met"] is None
+        for case in mine:
+            check_figure(case["ms_per_tick"])
+            assert case["ratio_to_8"] == case["ms_per_tick"]["median"] / mine[0]["ms_per_tick"]["median"]
+            assert case["met"] is (None if case["goal_ratio"] is None else case["ratio_to_8"] <= case["goal_ratio"])
+    text = bench.format_report(json.loads(result.output))
+    assert "robots=256 sites=32" in text and "goal <= 34.0x" in text

@@ -82,3 +82,17 @@ def test_render_errors_are_one_line(run_dir, tmp_path):
     assert result.exit_code == 2 and "poses.npz" in result.output and len(result.output.strip().splitlines()) == 1
     result = CliRunner().invoke(cli, ["render", "--run", str(run_dir), "--out", str(tmp_path / "x.jpg")])
     assert result.exit_code == 2 and ".png" in result.output
+
+
+def test_a_run_on_sites_is_drawn_one_arena_per_site(tmp_path):
+    run = tmp_path / "sites"
+    run_inprocess(Config(agents=8, sites=4, iterations=200, episodes=1, seed=3), run, progress=False)
+    out, gif = tmp_path / "sites.png", tmp_path / "sites.gif"
+    result = CliRunner().invoke(cli, ["render", "--run", str(run), "--out", str(out), "--gif", str(gif)])
+    assert result.exit_code == 0, result.output
+    grid = (720, 550)  # 2 x 2 arenas of 3.6 x 2.5 in, a title line, at 100 dpi; one arena is 720 x 520
+    assert _png_size(out.read_bytes()) == grid
+    from PIL import Image
+
+    with Image.open(gif) as animation:
+        assert animation.size == grid and animation.n_frames == 20

@@ -75,7 +75,8 @@ def load_config(config_file: str | None, flags: dict[str, Any]) -> Config:
         sections = {section: dataclasses.replace(getattr(cfg, section), **values)
                     for section, values in given.items() if section is not None}
         cfg = cfg.replace(**sections, **given.get(None, {}))
-        get_track(cfg.track)  # an unknown preset or a bad track file fails here, before anything starts
+        for track in (cfg.track, *cfg.site_tracks):  # an unknown preset or a bad file fails here, before anything starts
+            get_track(track)
         return cfg.validate()
     except (ConfigError, TrackError) as exc:
         fail(str(exc))

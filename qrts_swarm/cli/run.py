@@ -94,8 +94,11 @@ def _out(out: str | None) -> Path | None:
 def world(config_file, run_id, deadline, out, snapshot_every, session_options, **flags) -> None:
     """The world server: robots, observations, actions, rewards (one process)."""
     from qrts_swarm.nodes import world as node
+    from qrts_swarm.nodes.run_config import bus_refusal
 
     cfg = load_config(config_file, flags)
+    if refusal := bus_refusal(cfg):
+        fail(refusal)
     _serve(node.serve, cfg, checked_id(run_id, "run id"), session_options, _out(out),
            deadline_s=deadline, snapshot_every=snapshot_every)
 

@@ -132,6 +132,11 @@ class LinkConfig:
     # ({"from": tick, "until": tick, "groups": [[-1, 0, 1], [2, 3]]}, ...): links between groups are cut in
     # [from, until); nodes are agent indices, -1 the coordinator; a node in no group is alone
     partitions: tuple = ()
+    # between sites (Config.sites; a site's agents are the indices i with i mod sites == s): {"sites": [a, b],
+    # "loss": p} loses messages between sites a and b (either way; a == b: inside site a) with p instead of `loss`
+    site_loss: tuple = ()
+    # as `partitions`, with groups of sites ({"from", "until", "groups": [[0, 1], [2]]}; -1 the coordinator)
+    site_partitions: tuple = ()
     churn_every: int = 0  # ticks; at each multiple, churn_fraction of the learners are replaced by new ones
     churn_fraction: float = 0.25
 
@@ -148,6 +153,8 @@ class Config:
     iterations: int = flag(5000, 'Iterations per episode (a "simulation" in the paper).')
     episodes: int = flag(200, "Episodes, each from random poses.")  # 200 x 5000 = 1M iterations
     track: str = flag("ellipse", "Track preset or a JSON track file.")
+    sites: int = flag(1, "Arenas the robots are dealt to in turn, each a Robotarium with its own world.")
+    site_tracks: tuple = ()  # one preset or JSON track file per site; empty: `track` in every site
     seed: int = flag(0, "Seed of every random stream.")
     aggregation: str = flag("coordinator", "How the swarm table is built (relay: p2p forwarding what it heard).",
                             AGGREGATIONS)
@@ -176,9 +183,14 @@ class Config:
 
     def validate(self) -> "Config":
         lr = self.learning
+        sites = self.sites if isinstance(self.sites, int) and self.sites >= 1 else 1  # (a bad one is named below)
         checks = [
-            (isinstance(self.agents, int) and 1 <= self.agents <= self.robot.max_robots,
-             "agents", f"an integer from 1 to {self.robot.max_robots}"),
+            (isinstance(self.sites, int) and self.sites >= 1, "sites", "an integer >= 1"),
+            (isinstance(self.agents, int) and sites <= self.agents <= sites * self.robot.max_robots,
+             "agents", f"an integer from {sites} to {sites * self.robot.max_robots}: a robot at least and "
+             f"{self.robot.max_robots} at most per site (--sites adds arenas)"),
+            (len(self.site_tracks) in (0, sites) and all(isinstance(t, str) for t in self.site_tracks),
+             "site_tracks", "empty (every site on `track`) or one track preset or file per site"),
             (isinstance(self.iterations, int) and self.iterations >= 1, "iterations", "an integer >= 1"),
             (isinstance(self.episodes, int) and self.episodes >= 1, "episodes", "an integer >= 1"),
             (self.aggregation in self.AGGREGATIONS, "aggregation", " | ".join(self.AGGREGATIONS)),
@@ -199,6 +211,11 @@ class Config:
             (0.0 < self.links.churn_fraction <= 1.0, "links.churn_fraction", "a fraction in (0, 1]"),
             (all(_partition_ok(p) for p in self.links.partitions), "links.partitions",
              'a list of {"from": tick, "until": tick, "groups": [[node, ...], ...]} (nodes: agent indices, -1 the coordinator)'),
+            (all(_site_loss_ok(e, sites) for e in self.links.site_loss), "links.site_loss",
+             f'a list of {{"sites": [a, b], "loss": p}} (sites 0 to {sites - 1}, p in [0, 1))'),
+            (all(_partition_ok(p, sites) for p in self.links.site_partitions), "links.site_partitions",
+             f'a list of {{"from": tick, "until": tick, "groups": [[site, ...], ...]}} (sites 0 to {sites - 1}, '
+             '-1 the coordinator)'),
             (0.0 <= lr.alpha <= 1.0, "learning.alpha", "a number in [0, 1]"),
             (0.0 <= lr.gamma < 1.0, "learning.gamma", "a number in [0, 1)"),
             (0.0 <= lr.epsilon <= 1.0, "learning.epsilon", "a number in [0, 1]"),
@@ -222,11 +239,23 @@ class Config:
 MAX_LAG = 16  # ticks of delay or staleness: rows are kept aside this long at most
 
 
-def _partition_ok(cut: Any) -> bool:
+def _partition_ok(cut: Any, nodes: int | None = None) -> bool:
+    """A partition {"from", "until", "groups"}: groups of node numbers >= -1 (and below `nodes` if given)."""
     try:
         return (set(cut) == {"from", "until", "groups"} and all(isinstance(cut[k], int) for k in ("from", "until"))
-                and all(isinstance(node, int) and node >= -1 for group in cut["groups"] for node in group))
+                and all(isinstance(node, int) and -1 <= node < (nodes if nodes is not None else math.inf)
+                        for group in cut["groups"] for node in group))
     except TypeError:
+        return False
+
+
+def _site_loss_ok(entry: Any, sites: int) -> bool:
+    try:
+        pair, loss = entry["sites"], entry["loss"]
+        return (set(entry) == {"sites", "loss"} and len(pair) == 2
+                and all(isinstance(s, int) and 0 <= s < sites for s in pair)
+                and isinstance(loss, (int, float)) and 0.0 <= loss < 1.0)
+    except (TypeError, KeyError):
         return False
 
 

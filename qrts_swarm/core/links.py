@@ -1,10 +1,10 @@
 """The link model: which knowledge message reaches whom, and when, as pure functions of the run's config.
 
-    links = LinkModel(cfg.links, cfg.seed)
+    links = LinkModel(cfg.links, cfg.seed, cfg.sites)
     links.delivered(sender, receiver, "q_rows", tick)   # bool array, broadcast over the arguments
     links.lag                                           # ticks between a row's send and its use
     links.replaced(tick, n_agents)                      # agent slots whose learner is replaced at this tick
-    in_range(poses, comm_range)                         # (N, N) bool: who hears whom (p2p, relay)
+    in_range(poses, comm_range, site)                   # (N, N) bool: who hears whom (p2p, relay)
 
 A drop is decided by a hash of (seed, sender, receiver, message kind, tick), never by a random stream,
 so the in-process engine (for all agents at once) and every bus process (for the messages it receives)
@@ -43,32 +43,52 @@ def link_uniform(seed: int, sender, receiver, kind: int, tick) -> np.ndarray:
     return (h >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
 
 
-def in_range(poses: np.ndarray, comm_range: float) -> np.ndarray:
-    """(N, N) bool: robot j hears robot i when their centres are at most comm_range apart (0: everyone)."""
+def in_range(poses: np.ndarray, comm_range: float, site: np.ndarray | None = None) -> np.ndarray:
+    """(N, N) bool: robot j hears robot i when their centres are at most comm_range apart (0: everyone).
+
+    With `site` (N,) (poses in each site's own frame): comm_range is a radio's reach inside one arena;
+    robots of two sites always reach each other, over the network that joins the sites (docs/design.md)."""
     n = poses.shape[1]
     if comm_range <= 0:
         return np.ones((n, n), dtype=bool)
     x, y = poses[0], poses[1]
-    return np.hypot(x[:, None] - x, y[:, None] - y) <= comm_range
+    near = np.hypot(x[:, None] - x, y[:, None] - y) <= comm_range
+    return near if site is None else near | (site[:, None] != site)
 
 
 class LinkModel:
     """LinkConfig made callable (see the module docstring)."""
 
-    def __init__(self, links: LinkConfig, seed: int):
-        self.cfg, self.seed = links, seed
+    def __init__(self, links: LinkConfig, seed: int, sites: int = 1):
+        self.cfg, self.seed, self.sites = links, seed, sites
         self.lag = max(links.delay, links.staleness)  # a row of tick u is used from tick u + lag
-        self.lossless = links.loss == 0 and not links.partitions
+        self.lossless = links.loss == 0 and not (links.partitions or links.site_loss or links.site_partitions)
+        # loss between the sender's and the receiver's sites; index `sites` is the coordinator's (no site)
+        self.loss_between = np.full((sites + 1, sites + 1), links.loss)
+        for entry in links.site_loss:
+            a, b = entry["sites"]
+            self.loss_between[a, b] = self.loss_between[b, a] = entry["loss"]
 
     def delivered(self, sender, receiver, kind: str, tick) -> np.ndarray:
         """True where the message of `kind` sent by `sender` at `tick` reaches `receiver` (node numbers)."""
         shape = np.broadcast_shapes(np.shape(sender), np.shape(receiver), np.shape(tick))
         ok = np.ones(shape or (1,), dtype=bool)
-        if self.cfg.loss > 0:
+        if self.cfg.site_loss:
+            loss = self.loss_between[self._site(sender, self.sites), self._site(receiver, self.sites)]
+            ok &= link_uniform(self.seed, sender, receiver, KINDS[kind], tick).reshape(ok.shape) >= \
+                np.broadcast_to(loss, shape).reshape(ok.shape)
+        elif self.cfg.loss > 0:
             ok &= link_uniform(self.seed, sender, receiver, KINDS[kind], tick).reshape(ok.shape) >= self.cfg.loss
         for cut in self.cfg.partitions:
             ok &= ~(self._cut(cut, sender, receiver, tick).reshape(ok.shape))
+        for cut in self.cfg.site_partitions:
+            ok &= ~(self._cut(cut, self._site(sender), self._site(receiver), tick).reshape(ok.shape))
         return ok
+
+    def _site(self, node, coordinator: int = COORDINATOR) -> np.ndarray:
+        """The site of each node number (agent i: i mod sites); the coordinator's is `coordinator`."""
+        node = np.asarray(node, dtype=np.int64)
+        return np.where(node >= 0, node % self.sites, coordinator)
 
     @staticmethod
     def _cut(cut: dict, sender, receiver, tick) -> np.ndarray:

@@ -9,8 +9,9 @@ WORLD = 0  # the world's stream: initial poses, sensor noise and dropout
 AGENT = 1  # one stream per agent: exploration and the far-away search
 
 
-def world_rng(seed: int) -> np.random.Generator:
-    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, WORLD])))
+def world_rng(seed: int, site: int = 0) -> np.random.Generator:
+    """The stream of site `site`'s world (site 0: the one world of a single-arena run, as before sites)."""
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, WORLD] + ([site] if site else []))))
 
 
 def agent_rng(seed: int, index: int) -> np.random.Generator:

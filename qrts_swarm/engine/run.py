@@ -63,6 +63,7 @@ def summarize(result: TrainResult, *, run_id: str, engine: str, members: list[di
         "convergence_iteration_settled": figures["convergence_iteration_settled"],
         "success_rate": srp(result.inside) if result.ticks else None,
         "srp_last_episode": _srp_last_episode(result),
+        "sites": _per_site(result),
         "q_swarm_sha256": rundir.q_swarm_sha256(result.q_swarm),
         "q_local_sha256": [rundir.q_swarm_sha256(q) for q in result.q_local],
         "members": members,
@@ -75,12 +76,21 @@ def summarize(result: TrainResult, *, run_id: str, engine: str, members: list[di
     }
 
 
-def _srp_last_episode(result: TrainResult) -> float | None:
-    """Eq. 5 over the last episode run (whole or, for an interrupted run, the part of it that ran)."""
+def _srp_last_episode(result: TrainResult, agents: np.ndarray | slice = slice(None)) -> float | None:
+    """Eq. 5 over the last episode run (whole or, for an interrupted run, the part of it that ran), of `agents`."""
     if not result.ticks:
         return None
     iterations = result.config.iterations
-    return srp(result.inside[(result.ticks - 1) // iterations * iterations:result.ticks])
+    return srp(result.inside[(result.ticks - 1) // iterations * iterations:result.ticks, agents])
+
+
+def _per_site(result: TrainResult) -> list[dict[str, Any]]:
+    """Each site's robots and SRP (whole run, last episode): the pooled figures above, one arena at a time."""
+    site = result.site if result.site is not None else np.zeros(result.inside.shape[1], dtype=np.int64)
+    return [{"site": s, "agents": int(mask.sum()),
+             "success_rate": srp(result.inside[:, mask]) if result.ticks else None,
+             "srp_last_episode": _srp_last_episode(result, mask)}
+            for s, mask in ((s, site == s) for s in range(result.config.sites))]
 
 
 def verdict(summary: dict[str, Any]) -> str:
@@ -91,7 +101,11 @@ def verdict(summary: dict[str, Any]) -> str:
     it = summary.get("convergence_iteration")
     learned = (f"converged at iteration {it:,} (the smoothed MCR made 90 % of its rise)" if it is not None else
                "did not converge (the smoothed MCR did not rise)")
-    return f"{learned}; the last episode's SRP: {summary['srp_last_episode']:.1f} % of robot-iterations on the track"
+    sites = summary.get("sites") or []
+    per_site = (" (by site: " + " / ".join(f"{s['srp_last_episode']:.1f}" for s in sites) + " %)"
+                if len(sites) > 1 else "")
+    return (f"{learned}; the last episode's SRP: {summary['srp_last_episode']:.1f} % of robot-iterations on the "
+            f"track{per_site}")
 
 
 def write_results(out: Path, result: TrainResult, summary: dict[str, Any]) -> None:

@@ -24,6 +24,7 @@ import numpy as np
 
 from qrts_swarm.core.config import Config
 from qrts_swarm.core.links import COORDINATOR, LinkModel, in_range
+from qrts_swarm.core.sites import site_of
 from qrts_swarm.core.qrts import refresh_swarm_rows, swarm_aggregate
 
 NONE = np.zeros(0, dtype=np.int64)
@@ -88,6 +89,7 @@ class PeerViews:
     def __init__(self, cfg: Config, q_local: np.ndarray, links: LinkModel, relay: bool):
         self.q_local, self.links, self.relay, self.n = q_local, links, relay, q_local.shape[0]
         self.comm_range = cfg.links.comm_range
+        self.site = site_of(self.n, cfg.sites)  # reach: comm_range inside a site, always between sites
         self.copies = np.repeat(q_local[None], self.n, axis=0)  # (receiver, origin, S, 3)
         self.ticks = np.full(self.copies.shape[:3], -1, dtype=np.int64)
         self.view = swarm_aggregate(self.copies.swapaxes(0, 1))  # (A, S, 3): eq. 3 over origins
@@ -117,7 +119,7 @@ class PeerViews:
         self.copies[senders, senders, rows] = self.q_local[senders, rows]  # own rows: at once
         self.ticks[senders, senders, rows] = tick
         touched = [(senders, rows)]
-        reach = self.everyone if self.comm_range <= 0 else in_range(poses, self.comm_range)
+        reach = self.everyone if self.comm_range <= 0 else in_range(poses, self.comm_range, self.site)
         self.in_flight.push(tick, (self._message_rows(tick, senders, rows), reach))
         due = self.in_flight.pop(tick)
         accepted = (NONE, NONE, NONE)
@@ -169,7 +171,7 @@ class IndependentViews:
 
 
 def create_views(cfg: Config, q_local: np.ndarray):
-    links = LinkModel(cfg.links, cfg.seed)
+    links = LinkModel(cfg.links, cfg.seed, cfg.sites)
     if cfg.aggregation == "coordinator":
         return CoordinatorViews(cfg, q_local, links)
     if cfg.aggregation in ("p2p", "relay"):

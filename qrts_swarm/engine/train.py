@@ -1,7 +1,7 @@
 """The in-process engine: the whole swarm in one process, read top to bottom.
 
 One tick, the same order the distributed nodes follow:
-  1. the world observes (sensors, inside flag, nearby flag)
+  1. the world of every site observes (sensors, inside flag, nearby flag; core/sites.py)
   2. every agent's learning phase: Q-RTS update (eq. 2) of the transition that ends now
   3. the swarm tables are recomputed on the rows that changed (eq. 3), the link model deciding which
      rows reach whom and when (engine/swarm_views.py)
@@ -25,10 +25,9 @@ import numpy as np
 from qrts_swarm.core.config import Config
 from qrts_swarm.core.learner import Learners
 from qrts_swarm.core.links import LinkModel
+from qrts_swarm.core.sites import Sites
 from qrts_swarm.core.state import N_ACTIONS, N_STATES
-from qrts_swarm.core.streams import world_rng
 from qrts_swarm.core.tracks import Track
-from qrts_swarm.core.world import World
 from qrts_swarm.engine.swarm_views import create_views
 
 
@@ -49,6 +48,7 @@ class TrainResult:
     certificate: dict  # certificate solver stats
     wall_s: float
     ticks: int
+    site: np.ndarray | None = None  # (A,) each agent's site (arena); poses are in its frame
     poses: np.ndarray | None = None  # (T, 3, A) when record_poses
     pose_samples: np.ndarray | None = None  # (ceil(T / pose_every), 3, A) float32, ticks 0, k, 2k, ...
     pose_every: int = 0
@@ -79,10 +79,10 @@ def train(
     """
     cfg.validate()
     n_agents, n_ticks = cfg.agents, cfg.episodes * cfg.iterations
-    world = World(cfg, n_agents, world_rng(cfg.seed))
+    sites = Sites(cfg, n_agents, cfg.seed)
     learners = Learners(cfg, range(n_agents), cfg.seed, q_init=_broadcast(q_init, n_agents), compiled=True)
     swarm = create_views(cfg, learners.q_local)
-    links = LinkModel(cfg.links, cfg.seed)
+    links = LinkModel(cfg.links, cfg.seed, cfg.sites)
 
     rewards = np.zeros((n_ticks, n_agents))
     inside = np.zeros((n_ticks, n_agents), dtype=bool)
@@ -91,12 +91,12 @@ def train(
     samples = np.zeros((-(-n_ticks // pose_every), 3, n_agents), np.float32) if pose_every > 0 else None
     start, tick = time.perf_counter(), 0
     for episode in range(cfg.episodes):
-        obs = world.reset()
+        obs = sites.reset()
         learners.reset_episode()
         for _ in range(cfg.iterations):
             if track_schedule and tick in track_schedule:
-                world.set_track(track_schedule[tick])
-                obs = world.observe()
+                sites.set_track(track_schedule[tick])
+                obs = sites.observe()
             replaced = links.replaced(tick, n_agents)  # churn: new learners, empty tables
             if replaced.size:
                 learners.replace(replaced)
@@ -108,18 +108,18 @@ def train(
                 poses[tick] = obs.poses
             if samples is not None and tick % pose_every == 0:
                 samples[tick // pose_every] = obs.poses
-            obs = world.step(actions)
+            obs = sites.step(actions)
             tick += 1
             if on_progress is not None and tick % PROGRESS_EVERY == 0:
                 on_progress(tick, float(rewards[tick - PROGRESS_EVERY:tick].mean()))
             if stop is not None and stop():
                 break
         if on_episode is not None:
-            on_episode(episode, _result(cfg, learners, swarm, world, rewards, inside, avoiding, poses, start, tick,
-                                         samples, pose_every))
+            on_episode(episode, _result(cfg, learners, swarm, sites, rewards, inside, avoiding, poses, start, tick,
+                                        samples, pose_every))
         if stop is not None and stop():
             break
-    return _result(cfg, learners, swarm, world, rewards, inside, avoiding, poses, start, tick, samples, pose_every)
+    return _result(cfg, learners, swarm, sites, rewards, inside, avoiding, poses, start, tick, samples, pose_every)
 
 
 def _broadcast(q_init: np.ndarray | None, n_agents: int) -> np.ndarray | None:
@@ -134,7 +134,7 @@ def _broadcast(q_init: np.ndarray | None, n_agents: int) -> np.ndarray | None:
     return q_init.copy()
 
 
-def _result(cfg, learners, swarm, world, rewards, inside, avoiding, poses, start, tick,
+def _result(cfg, learners, swarm, sites, rewards, inside, avoiding, poses, start, tick,
             samples=None, pose_every=0) -> TrainResult:
     return TrainResult(
         config=cfg,
@@ -143,10 +143,11 @@ def _result(cfg, learners, swarm, world, rewards, inside, avoiding, poses, start
         rewards=rewards[:tick],
         inside=inside[:tick],
         avoiding=avoiding[:tick],
-        violations=world.violations.to_dict(),
-        certificate=world.avoidance.stats.to_dict(),
+        violations=sites.violations.to_dict(),
+        certificate=sites.certificate.to_dict(),
         wall_s=time.perf_counter() - start,
         ticks=tick,
+        site=sites.site,
         poses=None if poses is None else poses[:tick],
         pose_samples=None if samples is None else samples[:-(-tick // pose_every)],
         pose_every=pose_every,

@@ -75,6 +75,8 @@ class SwarmParallelEnv(ParallelEnv):
                  render_mode: str | None = None, **overrides: Any):
         cfg = Config.from_dict(config) if isinstance(config, dict) else (config or Config())
         self.cfg = cfg.replace(**overrides).validate() if overrides else cfg.validate()
+        if self.cfg.sites != 1:
+            raise ValueError(f"sites={self.cfg.sites}; the env simulates one arena (sites=1): one env per site")
         if observation not in OBSERVATIONS:
             raise ValueError(f"observation={observation!r}; accepted: {' | '.join(OBSERVATIONS)}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:

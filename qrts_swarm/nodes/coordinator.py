@@ -61,7 +61,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
                         q_local=swarm.members().copy(), keep_previous=True)
 
         row_ticks: dict[str, np.ndarray] = {}  # agent -> the tick of each row held (-1: a whole table's)
-        links = LinkModel(cfg.links, cfg.seed)
+        links = LinkModel(cfg.links, cfg.seed, cfg.sites)
         delay = cfg.links.delay
         heard: dict[int, dict[str, bool]] = {}  # tick -> whether each listed agent's rows of it get through (a memo)
 

@@ -26,7 +26,7 @@ from qrts_swarm.engine.run import ProgressBar, new_run_id
 from qrts_swarm.nodes.children import Children, wait_for_port
 from qrts_swarm.nodes.ctl_server import ControlServer
 from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S
-from qrts_swarm.nodes.run_config import run_q_bound
+from qrts_swarm.nodes.run_config import bus_refusal, run_q_bound
 from qrts_swarm.nodes.run_summary import collect_tables, write_run
 from qrts_swarm.nodes.runtime import CHECKPOINT_EVERY
 from qrts_swarm.nodes.supervisor import Supervisor
@@ -40,6 +40,8 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
             deadline_s: float = DEFAULT_DEADLINE_S, checkpoint_every: int = CHECKPOINT_EVERY) -> dict[str, Any]:
     """Run the swarm as processes on a Zenoh bus on loopback; write the run directory; return the summary."""
     cfg.validate()
+    if refusal := bus_refusal(cfg):
+        raise RuntimeError(refusal)
     run_id = run_id or new_run_id()
     out.mkdir(parents=True, exist_ok=True)
     for folder in STALE_FOLDERS:

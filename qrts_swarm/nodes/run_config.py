@@ -15,6 +15,14 @@ from qrts_swarm.core.reward import reward_bound
 CONFIG_REQUEST = "config"  # request id of the world's `reply` on keys.config(run)
 
 
+def bus_refusal(cfg: Config) -> str | None:
+    """Why the bus cannot run cfg (one line), or None: its world server simulates one site for now."""
+    if cfg.sites > 1:
+        return (f"--sites {cfg.sites}: the bus runs one site for now (a world server per site is not built yet); "
+                "run several sites in process: --engine inprocess")
+    return None
+
+
 def run_q_bound(cfg: Config) -> float:
     return q_bound(reward_bound(cfg.reward), cfg.learning.gamma)
 

@@ -55,7 +55,7 @@ class _Share:
 
     def __init__(self, cfg: Config, bus: Bus, agent_id: str, q_own: np.ndarray):
         self.bus, self.agent_id, self.q_own = bus, agent_id, q_own
-        self.links, self.me = LinkModel(cfg.links, cfg.seed), agent_index(agent_id)
+        self.links, self.me = LinkModel(cfg.links, cfg.seed, cfg.sites), agent_index(agent_id)
         self.lag, self.staleness, self.carried = self.links.lag, cfg.links.staleness, carries_rows(cfg)
         self.rows_key = keys.q_rows(bus.run_id, agent_id)
         bus.publisher(self.rows_key)

@@ -252,11 +252,17 @@ def _evaluate(spec: RunSpec, cfg: Config, q_local: np.ndarray, done: int) -> dic
     evaluated = train(eval_cfg, training=False, q_init=q_local,
                       on_progress=lambda tick, _: _report(spec.name, done + tick))
     per_episode = srp_per_episode(evaluated.inside, eval_cfg.iterations)
+    by_site = {}
+    if cfg.sites > 1:  # each site's robots alone
+        by_site["srp_mean_by_site"] = [
+            round(float(srp_per_episode(evaluated.inside[:, evaluated.site == site], eval_cfg.iterations).mean()), 3)
+            for site in range(cfg.sites)]
     return {
         "episodes": int(per_episode.size),
         "srp_per_episode": per_episode.round(3).tolist(),
         "srp_mean": round(float(per_episode.mean()), 3),
         "srp_std": round(float(per_episode.std(ddof=1)) if per_episode.size > 1 else 0.0, 3),
+        **by_site,
         "wall_s": round(evaluated.wall_s, 3),
     }
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 from pathlib import Path
 from typing import Any, Callable
 
@@ -137,12 +138,15 @@ class RunData:
             self.iterations = int(self.config["iterations"])
             self.arena = tuple(self.config.get("robot", {}).get("arena", RobotConfig().arena))
             track = self.config["track"]
+            self.sites = int(self.config.get("sites", 1))
+            site_tracks = list(self.config.get("site_tracks") or [track] * self.sites)
         except FileNotFoundError:
             raise RenderError(f"{self.run}: no run.json; pass the directory a `qrts-swarm run --out` wrote") from None
         except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError, AttributeError) as exc:
             raise RenderError(f"{self.run / 'run.json'}: not a run.json ({type(exc).__name__}: {exc})") from None
         try:
             self.track = get_track(track)
+            self.site_tracks = [get_track(name) for name in site_tracks]  # robot i is in site i mod sites
         except TrackError as exc:
             raise RenderError(f"{self.run / 'run.json'}: its track cannot be loaded: {exc}") from None
 
@@ -180,24 +184,57 @@ def trajectories_png(data: RunData, out: Path) -> Path:
     last = episode.max()
     n = poses.shape[2]
     colours = _colours(n)
-    fig = new_figure((7.2, 5.2))
-    ax = fig.add_axes((0.01, 0.08, 0.98, 0.85))
-    draw_arena(ax, data.track, data.arena)
+    episodes = int(last) + 1
+    title = f"{n} robot(s), {data.config['track']}, {episodes} episode(s) (last in colour), poses every {every} ticks"
+    if data.sites == 1:
+        fig = new_figure((7.2, 5.2))
+        _trajectory_panel(fig.add_axes((0.01, 0.08, 0.98, 0.85)), data.track, data.arena, poses, broken, episode,
+                          avoiding, np.arange(n), colours)
+        fig.axes[0].set_title(f"{data.run_id}: {title}", fontsize=9)
+        fig.legend(loc="lower center", fontsize=7, ncol=min(n + 1, 6), frameon=False)
+        return save_png(fig, out, tight_layout=False)
+    fig = new_figure(_site_grid_size(data.sites))
+    for site, ax in enumerate(_site_axes(fig, data.sites)):
+        robots = np.arange(site, n, data.sites)
+        _trajectory_panel(ax, data.site_tracks[site], data.arena, poses, broken, episode, avoiding, robots, colours)
+        ax.set_title(_site_title(data, site), fontsize=8)
+    fig.suptitle(f"{data.run_id}: {title}, {data.sites} sites", fontsize=9)
+    return save_png(fig, out, tight_layout=False)
+
+
+def _site_grid_size(sites: int) -> tuple[float, float]:
+    columns = math.ceil(math.sqrt(sites))
+    return 3.6 * columns, 2.5 * math.ceil(sites / columns) + 0.5
+
+
+def _site_axes(fig: Figure, sites: int) -> list:
+    """One axes per site, in a near-square grid under a title line: each site in its own arena frame."""
+    columns = math.ceil(math.sqrt(sites))
+    rows = math.ceil(sites / columns)
+    return [fig.add_axes((column / columns, 1 - (row + 1) * 0.92 / rows - 0.04, 1 / columns, 0.88 / rows))
+            for row, column in (divmod(site, columns) for site in range(sites))]
+
+
+def _site_title(data: RunData, site: int) -> str:
+    return f"site {site}: {data.site_tracks[site].name}, a{site}, a{site + data.sites}, ..."
+
+
+def _trajectory_panel(ax, track: Track, arena, poses, broken, episode, avoiding, robots, colours) -> None:
+    """The trajectories of `robots` (indices into the pose arrays' robot axis) in one arena."""
+    last = episode.max()
     earlier, final = np.where(episode[:, None, None] < last, broken, np.nan), np.where(
         episode[:, None, None] == last, broken, np.nan)
-    for i in range(n):
+    draw_arena(ax, track, arena)
+    for i in robots:
         ax.plot(earlier[:, 0, i], earlier[:, 1, i], color=colours[i], lw=0.5, alpha=0.15, zorder=2)
         ax.plot(final[:, 0, i], final[:, 1, i], color=colours[i], lw=1.3, zorder=3, label=f"a{i}")
-    taken_over = np.argwhere(avoiding)  # (K, 2) sample index, robot
+    mine = np.zeros(poses.shape[2], dtype=bool)
+    mine[robots] = True
+    taken_over = np.argwhere(avoiding & mine)  # (K, 2) sample index, robot
     if len(taken_over):
         ax.scatter(poses[taken_over[:, 0], 0, taken_over[:, 1]], poses[taken_over[:, 0], 1, taken_over[:, 1]],
                    s=6, color=AVOIDING_COLOUR, zorder=3.5, label="collision avoidance")
-    draw_robots(ax, poses[-1].astype(np.float64), avoiding[-1], colours)
-    episodes = int(last) + 1
-    ax.set_title(f"{data.run_id}: {n} robot(s), {data.config['track']}, {episodes} episode(s) "
-                 f"(last in colour), poses every {every} ticks", fontsize=9)
-    fig.legend(loc="lower center", fontsize=7, ncol=min(n + 1, 6), frameon=False)
-    return save_png(fig, out, tight_layout=False)
+    draw_robots(ax, poses[-1][:, robots].astype(np.float64), avoiding[-1][robots], [colours[i] for i in robots])
 
 
 def trajectories_gif(data: RunData, out: Path, frames: int = GIF_FRAMES, fps: int = GIF_FPS) -> Path:
@@ -209,12 +246,28 @@ def trajectories_gif(data: RunData, out: Path, frames: int = GIF_FRAMES, fps: in
     fig = new_figure()
     start = in_last[0]
 
+    if data.sites > 1:
+        fig = new_figure(_site_grid_size(data.sites))
+
     def frame(k: int) -> None:
         index = picks[k]
         tail = poses[max(start, index - TAIL_SAMPLES):index + 1].astype(np.float64)
-        tick = index * every
-        draw_frame(fig, data.track, data.arena, poses[index].astype(np.float64), avoiding[index],
-                   title=f"{data.run_id}: tick {tick:,} (episode {episode[index] + 1})", tails=tail)
+        title = f"{data.run_id}: tick {index * every:,} (episode {episode[index] + 1})"
+        if data.sites == 1:
+            draw_frame(fig, data.track, data.arena, poses[index].astype(np.float64), avoiding[index], title=title,
+                       tails=tail)
+            return
+        fig.clear()
+        colours = _colours(poses.shape[2])
+        for site, ax in enumerate(_site_axes(fig, data.sites)):  # robot i is in site i mod sites
+            robots = np.arange(site, poses.shape[2], data.sites)
+            draw_arena(ax, data.site_tracks[site], data.arena)
+            for i in robots:
+                ax.plot(tail[:, 0, i], tail[:, 1, i], color=colours[i], lw=1.0, alpha=0.8, zorder=2)
+            draw_robots(ax, poses[index][:, robots].astype(np.float64), avoiding[index][robots],
+                        [colours[i] for i in robots])
+            ax.set_title(_site_title(data, site), fontsize=8)
+        fig.suptitle(title, fontsize=9)
 
     return save_gif(fig, frame, len(picks), out, fps)
 

@@ -36,9 +36,11 @@ and `--staleness` are flags too), for example `{"aggregation": "p2p", "links": {
 |---|---|---|
 | `loss` | 0 | probability that one knowledge message (`q_rows`, `qsw_rows`) is lost on one link (sender, receiver) |
 | `delay` | 0 | ticks a knowledge message takes: a row of tick u is used at tick u + delay |
-| `comm_range` | 0 | p2p and relay: a row reaches only agents within this many metres of its sender at its tick (0 = any) |
+| `comm_range` | 0 | p2p and relay: a row reaches only agents within this many metres of its sender at its tick (0 = any); robots of two sites (`--sites`) always reach each other, over the network joining the sites |
 | `staleness` | 0 | K: agents decide at tick t on the rows of tick t - K; on the bus a row still missing then is skipped after 0.1 s (or at once when a later message of its sender is in), applied when it comes, and its sender's table re-fetched K ticks later |
 | `partitions` | [] | `{"from": tick, "until": tick, "groups": [[-1, 0, 1], [2, 3]]}`: links between groups are cut in [from, until); nodes are agent indices, -1 the coordinator, a node in no group is alone |
+| `site_loss` | [] | `{"sites": [a, b], "loss": p}`: messages between a robot of site a and one of site b (either way; a = b: inside site a) are lost with p instead of `loss`; robot i is in site i mod `sites`, the coordinator in none (two labs over a lossy internet link: `[{"sites": [0, 1], "loss": 0.3}]`) |
+| `site_partitions` | [] | as `partitions`, with groups of sites: `{"from": 0, "until": 5000, "groups": [[0], [1]]}` cuts every link between the robots of sites 0 and 1 |
 | `churn_every` | 0 | every this many ticks, `churn_fraction` (0.25) of the learners, the next ones in turn, are replaced by new learners with empty tables (the robot stays; the swarm keeps the old learner's rows until the new one overwrites them) |
 
 Every drop is a hash of (seed, sender, receiver, message kind, tick) (`core/links.py`), so the in-process

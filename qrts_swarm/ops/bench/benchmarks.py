@@ -229,6 +229,36 @@ def bench_train(quick: bool) -> dict:
             "cases": cases}
 
 
+SCALE_CASES = ((8, 1), (16, 2), (64, 8), (256, 32))  # (robots, sites): 8 robots per arena
+SCALE_GOALS = {64: 8.5, 256: 34.0}  # issue "swarms past the paper": at most this many times the 8-robot tick
+
+
+@benchmark("scale")
+def bench_scale(quick: bool) -> dict:
+    """In-process tick at 8 robots per site as the swarm grows, beside the 8-robot, 1-site tick (interleaved)."""
+    from qrts_swarm.engine.train import train
+
+    iterations, repeats = (100, 3) if quick else (500, 5)
+    cases = []
+    for aggregation in ("coordinator", "p2p"):
+        configs = [Config(agents=n, sites=k, episodes=1, iterations=iterations, aggregation=aggregation)
+                   for n, k in SCALE_CASES]
+        train(configs[0].replace(iterations=10))  # compiled kernels loaded before the first timing
+        samples: list[list[float]] = [[] for _ in configs]
+        for _ in range(repeats):
+            for cfg, times in zip(configs, samples):
+                times.append(1e3 * train(cfg).wall_s / iterations)
+        base = statistics.median(samples[0])
+        for cfg, times in zip(configs, samples):
+            ratio = statistics.median(times) / base
+            goal = SCALE_GOALS.get(cfg.agents)
+            cases.append({"aggregation": aggregation, "robots": cfg.agents, "sites": cfg.sites,
+                          "ms_per_tick": summary(times), "ratio_to_8": ratio, "goal_ratio": goal,
+                          "met": None if goal is None else ratio <= goal})
+    return {"description": "train(Config(agents=N, sites=N/8)): ms per tick, and its ratio to 8 robots on 1 site",
+            "cases": cases}
+
+
 # phase -> (module, class, method) timed around each call; inclusive times (step holds avoidance and observe)
 TICK_PHASES = {
     "learner observe (state, reward, eq. 2)": ("qrts_swarm.core.learner", "Learners", "observe"),
@@ -550,6 +580,13 @@ def format_report(report: dict) -> str:
                 w, c, a = case["world"], case["coordinator"], case["agent"]
                 lines.append(f"  agents={case['agents']}  world {w['median']:.1f} [{w['min']:.1f}-{w['max']:.1f}]  "
                              f"coordinator {c['median']:.1f}  agent {a['median']:.1f} [{a['min']:.1f}-{a['max']:.1f}] MiB")
+            elif "ratio_to_8" in case:
+                t = case["ms_per_tick"]
+                goal = "" if case["goal_ratio"] is None else \
+                    f"  goal <= {case['goal_ratio']}x: {'met' if case['met'] else 'not met'}"
+                lines.append(f"  {case['aggregation']:>11} robots={case['robots']:>3} sites={case['sites']:>2}  "
+                             f"{t['median']:8.2f} ms/tick [{t['min']:.2f}-{t['max']:.2f}]  "
+                             f"{case['ratio_to_8']:6.2f}x the 8-robot tick{goal}")
             elif "phase" in case:
                 t = case["us_per_tick"]
                 lines.append(f"  {case['phase']:<58} {t['median']:7.1f} us [{t['min']:.1f}-{t['max']:.1f}]")
