@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 from pathlib import Path
 
 
@@ -19,3 +20,13 @@ def processes_with(marker: str) -> dict[int, str]:
         if marker in cmdline and "qrts_swarm" in cmdline:
             found[int(entry)] = cmdline
     return found
+
+
+def kill_processes_with(*markers: str) -> None:
+    """SIGKILL every qrts_swarm process whose command line contains one of `markers` (a test's leftovers)."""
+    for marker in markers:
+        for pid in processes_with(marker):
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass

@@ -21,7 +21,7 @@ from qrts_swarm.core.config import Config
 from qrts_swarm.core.qrts import swarm_aggregate
 from qrts_swarm.engine import rundir
 from qrts_swarm.engine.train import train
-from processes import processes_with  # tests/processes.py
+from processes import kill_processes_with, processes_with  # tests/processes.py
 
 pytestmark = pytest.mark.timeout(90)
 SUMMARY_FIELDS = ("schema", "run_id", "engine", "aggregation", "clock", "seed", "agents", "iterations", "wall_s",
@@ -30,15 +30,6 @@ SUMMARY_FIELDS = ("schema", "run_id", "engine", "aggregation", "clock", "seed", 
 
 def cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "qrts_swarm", *args]
-
-
-def kill_everything(*markers: str) -> None:
-    for marker in markers:
-        for pid in processes_with(marker):
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
 
 
 class LiveRun:
@@ -100,7 +91,7 @@ class LiveRun:
         if self.proc.poll() is None:
             self.proc.kill()
         self.proc.wait(timeout=10)
-        kill_everything(str(self.out), self.endpoint)
+        kill_processes_with(str(self.out), self.endpoint)
 
 
 def checkpoint(out: Path, agent_id: str, source: str, timeout: float = 20) -> tuple[np.ndarray, dict]:
@@ -129,7 +120,7 @@ def test_bus_run_ends_with_the_same_tables_as_the_in_process_engine(tmp_path, ag
                                   "--out", str(out), "--quiet"), capture_output=True, timeout=80)
         assert done.returncode == 0, done.stdout.decode()[-2000:] + done.stderr.decode()[-2000:]
     finally:
-        kill_everything(str(out))
+        kill_processes_with(str(out))
     summary = json.loads((out / "summary.json").read_text())
     reference = train(cfg)
     assert summary["iterations"] == reference.ticks == episodes * iterations
@@ -287,7 +278,7 @@ def test_a_bus_run_records_the_same_poses_as_its_in_process_twin(tmp_path):
                                   "--seed", "4", "--out", str(out), "--quiet"), capture_output=True, timeout=80)
         assert done.returncode == 0, done.stdout.decode()[-2000:] + done.stderr.decode()[-2000:]
     finally:
-        kill_everything(str(out))
+        kill_processes_with(str(out))
     reference = train(cfg, pose_every=POSE_EVERY)
     twin = tmp_path / "twin.npz"
     rundir.write_poses(twin, reference.pose_samples, POSE_EVERY, reference.avoiding)

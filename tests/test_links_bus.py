@@ -25,7 +25,7 @@ from qrts_swarm.engine.train import train
 from qrts_swarm.nodes.lockstep import Lockstep
 from qrts_swarm.nodes.run_config import run_q_bound
 from qrts_swarm.nodes.sharing import create_share, row_stamp, subscribe_ticks_and_rows
-from processes import processes_with  # tests/processes.py
+from processes import kill_processes_with  # tests/processes.py
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -41,8 +41,7 @@ def _bus_run(out: Path, cfg: Config, *extra: str) -> dict:
                               capture_output=True, timeout=100)
         assert done.returncode == 0, done.stdout.decode()[-2000:] + done.stderr.decode()[-2000:]
     finally:
-        for pid in processes_with(str(out)):
-            subprocess.run(["kill", "-9", str(pid)], check=False)
+        kill_processes_with(str(out))
     return json.loads((out / "summary.json").read_text())
 
 

@@ -5,7 +5,6 @@ MCR and SRP from the world's durable record, and a `status`. Real `qrts-swarm ru
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -19,7 +18,7 @@ from qrts_swarm.bus import Inbox, keys
 from qrts_swarm.core.metrics import final_mcr
 from qrts_swarm.engine import rundir
 from qrts_swarm.ops.live.control import Control, OpsError
-from processes import processes_with  # tests/processes.py
+from processes import kill_processes_with  # tests/processes.py
 
 pytestmark = pytest.mark.timeout(150)
 AGENTS, EPISODES, ITERATIONS = 2, 4, 1500  # 6,000 ticks; the snapshots are every 500
@@ -88,11 +87,7 @@ class Run:
         if self.proc.poll() is None:
             self.proc.kill()
         self.proc.wait(timeout=10)
-        for pid in processes_with(str(self.out)):
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        kill_processes_with(str(self.out))
 
 
 @pytest.fixture

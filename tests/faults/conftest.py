@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -21,7 +20,7 @@ from qrts_swarm.bus import Inbox, keys
 from qrts_swarm.ops.live.control import OpsError
 from qrts_swarm.ops.live.faults import Faults
 from qrts_swarm.ops.live.monitor import Monitor
-from processes import processes_with  # tests/processes.py
+from processes import kill_processes_with  # tests/processes.py
 
 T = TypeVar("T")
 
@@ -100,11 +99,7 @@ class Swarm:
         if self.proc.poll() is None:
             self.proc.kill()
         self.proc.wait(timeout=10)
-        for pid in processes_with(str(self.out)):
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        kill_processes_with(str(self.out))
 
 
 @pytest.fixture
