@@ -16,7 +16,7 @@ from qrts_swarm.bus import Bus, Inbox, SessionOptions, keys
 from qrts_swarm.bus.codec import MAX_PAYLOAD_BYTES, decode, encode
 from qrts_swarm.bus.membership import Membership
 from qrts_swarm.bus.session import free_port, loopback_endpoint
-from qrts_swarm.core.config import Config, RobotConfig
+from qrts_swarm.core.config import Config, LinkConfig, RobotConfig
 from qrts_swarm.core.qrts import swarm_aggregate
 from qrts_swarm.core.state import N_ACTIONS, N_STATES
 from qrts_swarm.engine.swarm_views import create_views
@@ -59,6 +59,25 @@ def test_every_view_of_256_agents_is_eq3_over_every_table(aggregation):
         expected = swarm_aggregate(q_local)
         assert all(np.array_equal(views.view[j], expected) for j in range(n)), tick
     assert np.count_nonzero(expected.any(axis=1)) > 100
+
+
+@pytest.mark.parametrize("aggregation", ["p2p", "relay"])
+def test_each_peer_view_stays_eq3_over_its_copies_while_rows_rise_and_fall(aggregation):
+    """PeerViews keeps each receiver's max and min over origins instead of taking eq. 3 over every origin again:
+    with rows that rise and fall (the extremes move inward), loss, a range, a delay and 3 sites, every view is
+    eq. 3 over what its receiver holds, bit for bit, at every tick."""
+    n, rng = 24, np.random.default_rng(11)
+    cfg = swarm_config(n, aggregation=aggregation, sites=3, links=LinkConfig(loss=0.3, comm_range=0.6, delay=1))
+    q_local = np.zeros((n, N_STATES, N_ACTIONS))
+    views = create_views(cfg, q_local)
+    for tick in range(300):
+        changed = np.where(rng.random(n) < 0.8, rng.integers(0, 6, n), -1)  # 6 states: rows change again and again
+        moved = changed >= 0
+        q_local[moved.nonzero()[0], changed[moved]] = rng.normal(size=(moved.sum(), N_ACTIONS))
+        views.update(tick, changed, rng.uniform(-1.0, 1.0, (3, n)))
+        assert all(np.array_equal(views.view[j], swarm_aggregate(views.copies[j])) for j in range(n)), tick
+    held = views.copies[:, :, :6]
+    assert not np.array_equal(held[0], held[1])  # loss and range made the receivers hold different copies
 
 
 def test_a_relay_agent_holding_rows_of_300_members_sends_them_all(tmp_path):

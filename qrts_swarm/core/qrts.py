@@ -84,7 +84,11 @@ def swarm_aggregate(q_tables: np.ndarray) -> np.ndarray:
     q_tables (A, ...) -> (...): max_i Q_i if |max| >= |min|, else min_i Q_i. Works on whole
     tables (A, S, 3) or on selected rows (q_tables[:, rows] -> (R, 3)).
     """
-    high, low = np.maximum.reduce(q_tables, axis=0), np.minimum.reduce(q_tables, axis=0)
+    return signed_extreme(np.maximum.reduce(q_tables, axis=0), np.minimum.reduce(q_tables, axis=0))
+
+
+def signed_extreme(high: np.ndarray, low: np.ndarray) -> np.ndarray:
+    """Eq. 3 from the entrywise max and min over the tables: the one of larger magnitude (the max on a tie)."""
     return np.where(np.abs(high) >= np.abs(low), high, low)
 
 

@@ -25,7 +25,7 @@ import numpy as np
 from qrts_swarm.core.config import Config
 from qrts_swarm.core.links import COORDINATOR, LinkModel, in_range
 from qrts_swarm.core.sites import site_of
-from qrts_swarm.core.qrts import refresh_swarm_rows, swarm_aggregate
+from qrts_swarm.core.qrts import refresh_swarm_rows, signed_extreme, swarm_aggregate
 
 NONE = np.zeros(0, dtype=np.int64)
 
@@ -92,7 +92,9 @@ class PeerViews:
         self.site = site_of(self.n, cfg.sites)  # reach: comm_range inside a site, always between sites
         self.copies = np.repeat(q_local[None], self.n, axis=0)  # (receiver, origin, S, 3)
         self.ticks = np.full(self.copies.shape[:3], -1, dtype=np.int64)
-        self.view = swarm_aggregate(self.copies.swapaxes(0, 1))  # (A, S, 3): eq. 3 over origins
+        # each receiver's entrywise max and min over origins (A, S, 3), kept up to date: its view is eq. 3 of them
+        self.high, self.low = self.copies.max(axis=1), self.copies.min(axis=1)
+        self.view = signed_extreme(self.high, self.low)
         self.in_flight = _Due(links.lag)
         self.forward = (NONE, NONE, NONE)  # (holder, origin, state) accepted at the last delivery (relay)
         self.everyone = np.ones((self.n, self.n), dtype=bool)  # unlimited range: one matrix for the whole run
@@ -116,26 +118,40 @@ class PeerViews:
     def update(self, tick: int, changed: np.ndarray, poses: np.ndarray) -> None:
         senders = (changed >= 0).nonzero()[0]
         rows = changed[senders]
+        touched = [(senders, rows, self.copies[senders, senders, rows], self.q_local[senders, rows])]
         self.copies[senders, senders, rows] = self.q_local[senders, rows]  # own rows: at once
         self.ticks[senders, senders, rows] = tick
-        touched = [(senders, rows)]
         reach = self.everyone if self.comm_range <= 0 else in_range(poses, self.comm_range, self.site)
         self.in_flight.push(tick, (self._message_rows(tick, senders, rows), reach))
         due = self.in_flight.pop(tick)
         accepted = (NONE, NONE, NONE)
         if due is not None:
-            accepted = self._deliver(*due)
-            touched.append((accepted[0], accepted[2]))
+            accepted, old, new = self._deliver(*due)
+            touched.append((accepted[0], accepted[2], old, new))
         if self.relay:
             self.forward = accepted
-        holder, state = (np.concatenate(parts) for parts in zip(*touched))
+        holder, state, old, new = (np.concatenate(parts) for parts in zip(*touched))
         if holder.size:
-            pairs = np.unique(holder * self.copies.shape[2] + state)
-            holder, state = np.divmod(pairs, self.copies.shape[2])
-            self.view[holder, state] = swarm_aggregate(self.copies[holder, :, state].swapaxes(0, 1))
+            self._fold(holder, state, old, new)
 
-    def _deliver(self, sent: int, message: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Apply the rows sent at `sent` to every receiver they reach; returns (receiver, origin, state) applied."""
+    def _fold(self, holder: np.ndarray, state: np.ndarray, old: np.ndarray, new: np.ndarray) -> None:
+        """Eq. 3 again on the rows whose copies changed from `old` to `new` (K, 3) at (holder, state): a new value
+        can only raise a max or lower a min, and a row whose extreme was an old value that moved inward is taken
+        again over every origin. max and min are exact, so this is eq. 3 over the copies, bit for bit, in
+        O(changes) rather than O(changes x origins) (docs/performance.md, scale)."""
+        inward = (((old == self.high[holder, state]) & (new < old))
+                  | ((old == self.low[holder, state]) & (new > old))).any(axis=1)
+        np.maximum.at(self.high, (holder, state), new)
+        np.minimum.at(self.low, (holder, state), new)
+        if inward.any():
+            h, s = holder[inward], state[inward]
+            self.high[h, s], self.low[h, s] = self.copies[h, :, s].max(axis=1), self.copies[h, :, s].min(axis=1)
+        holder, state = np.divmod(np.unique(holder * self.copies.shape[2] + state), self.copies.shape[2])
+        self.view[holder, state] = signed_extreme(self.high[holder, state], self.low[holder, state])
+
+    def _deliver(self, sent: int, message: tuple) -> tuple[tuple, np.ndarray, np.ndarray]:
+        """Apply the rows sent at `sent` to every receiver they reach; returns ((receiver, origin, state) applied,
+        the values they replaced, the values they got)."""
         (sender, origin, state, values, origin_tick), reach = message
         k, receiver = reach[sender].nonzero()  # receivers in range of each row's sender
         keep = (receiver != sender[k]) & (receiver != origin[k])  # an agent's own rows are never overwritten
@@ -151,9 +167,11 @@ class PeerViews:
             key = (receiver * self.n + origin[k]) * self.copies.shape[2] + state[k]
             last = np.append(key[1:] != key[:-1], True)
             k, receiver = k[last], receiver[last]
-        self.copies[receiver, origin[k], state[k]] = values[k]
-        self.ticks[receiver, origin[k], state[k]] = origin_tick[k]
-        return receiver, origin[k], state[k]
+        applied = (receiver, origin[k], state[k])
+        old = self.copies[applied]
+        self.copies[applied] = values[k]
+        self.ticks[applied] = origin_tick[k]
+        return applied, old, values[k]
 
     def global_table(self) -> np.ndarray:
         return swarm_aggregate(self.q_local)
