@@ -76,6 +76,7 @@ def test_each_peer_view_stays_eq3_over_its_copies_while_rows_rise_and_fall(aggre
         q_local[moved.nonzero()[0], changed[moved]] = rng.normal(size=(moved.sum(), N_ACTIONS))
         views.update(tick, changed, rng.uniform(-1.0, 1.0, (3, n)))
         assert all(np.array_equal(views.view[j], swarm_aggregate(views.copies[j])) for j in range(n)), tick
+        assert np.array_equal(views.n_high, (views.copies == views.high[:, None]).sum(axis=1)), tick
     held = views.copies[:, :, :6]
     assert not np.array_equal(held[0], held[1])  # loss and range made the receivers hold different copies
 

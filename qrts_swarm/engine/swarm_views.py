@@ -92,8 +92,11 @@ class PeerViews:
         self.site = site_of(self.n, cfg.sites)  # reach: comm_range inside a site, always between sites
         self.copies = np.repeat(q_local[None], self.n, axis=0)  # (receiver, origin, S, 3)
         self.ticks = np.full(self.copies.shape[:3], -1, dtype=np.int64)
-        # each receiver's entrywise max and min over origins (A, S, 3), kept up to date: its view is eq. 3 of them
+        # each receiver's entrywise max and min over origins (A, S, 3) and how many origins hold each, kept up to
+        # date: its view is eq. 3 of them
         self.high, self.low = self.copies.max(axis=1), self.copies.min(axis=1)
+        self.n_high = (self.copies == self.high[:, None]).sum(axis=1)
+        self.n_low = (self.copies == self.low[:, None]).sum(axis=1)
         self.view = signed_extreme(self.high, self.low)
         self.in_flight = _Due(links.lag)
         self.forward = (NONE, NONE, NONE)  # (holder, origin, state) accepted at the last delivery (relay)
@@ -135,18 +138,31 @@ class PeerViews:
             self._fold(holder, state, old, new)
 
     def _fold(self, holder: np.ndarray, state: np.ndarray, old: np.ndarray, new: np.ndarray) -> None:
-        """Eq. 3 again on the rows whose copies changed from `old` to `new` (K, 3) at (holder, state): a new value
-        can only raise a max or lower a min, and a row whose extreme was an old value that moved inward is taken
-        again over every origin. max and min are exact, so this is eq. 3 over the copies, bit for bit, in
-        O(changes) rather than O(changes x origins) (docs/performance.md, scale)."""
-        inward = (((old == self.high[holder, state]) & (new < old))
-                  | ((old == self.low[holder, state]) & (new > old))).any(axis=1)
-        np.maximum.at(self.high, (holder, state), new)
-        np.minimum.at(self.low, (holder, state), new)
-        if inward.any():
-            h, s = holder[inward], state[inward]
-            self.high[h, s], self.low[h, s] = self.copies[h, :, s].max(axis=1), self.copies[h, :, s].min(axis=1)
-        holder, state = np.divmod(np.unique(holder * self.copies.shape[2] + state), self.copies.shape[2])
+        """Eq. 3 again on the rows whose copies changed from `old` to `new` (K, 3) at (holder, state), one change per
+        (holder, origin, state): each extreme is raised (lowered) by the new values and counts the origins at it;
+        one whose every holder moved inward is taken again over every origin. max and min are exact, so this is eq.
+        3 over the copies, bit for bit, in O(changes) rather than O(changes x origins) (docs/performance.md, scale)."""
+        states = self.copies.shape[2]
+        key = holder * states + state
+        order = np.argsort(key, kind="stable")
+        key, old, new = key[order], old[order], new[order]
+        starts = np.r_[True, key[1:] != key[:-1]]
+        first, group = np.flatnonzero(starts), np.cumsum(starts) - 1  # each pair's first change; each change's pair
+        holder, state = np.divmod(key[first], states)
+        for extreme, count, keep in ((self.high, self.n_high, np.maximum), (self.low, self.n_low, np.minimum)):
+            before = extreme[holder, state]  # (pairs, 3)
+            after = keep(before, keep.reduceat(new, first))
+            left = count[holder, state] - np.add.reduceat(old == before[group], first, dtype=np.int64)
+            joined = np.add.reduceat(new == after[group], first, dtype=np.int64)
+            count[holder, state] = np.where(after != before, 0, left) + joined  # a new extreme: only new values
+            extreme[holder, state] = after
+        emptied = ((self.n_high[holder, state] == 0) | (self.n_low[holder, state] == 0)).any(axis=1)
+        if emptied.any():
+            h, s = holder[emptied], state[emptied]
+            held = self.copies[h, :, s]  # (P, origins, 3)
+            self.high[h, s], self.low[h, s] = held.max(axis=1), held.min(axis=1)
+            self.n_high[h, s] = (held == self.high[h, s][:, None]).sum(axis=1)
+            self.n_low[h, s] = (held == self.low[h, s][:, None]).sum(axis=1)
         self.view[holder, state] = signed_extreme(self.high[holder, state], self.low[holder, state])
 
     def _deliver(self, sent: int, message: tuple) -> tuple[tuple, np.ndarray, np.ndarray]:
