@@ -195,22 +195,27 @@ def trajectories_png(data: RunData, out: Path) -> Path:
         return save_png(fig, out, tight_layout=False)
     fig = new_figure(_site_grid_size(data.sites))
     for site, ax in enumerate(_site_axes(fig, data.sites)):
-        robots = np.arange(site, n, data.sites)
+        robots = np.arange(site, n, data.sites)  # robot i is in site i mod sites (core/sites.py)
         _trajectory_panel(ax, data.site_tracks[site], data.arena, poses, broken, episode, avoiding, robots, colours)
         ax.set_title(_site_title(data, site), fontsize=8)
     fig.suptitle(f"{data.run_id}: {title}, {data.sites} sites", fontsize=9)
     return save_png(fig, out, tight_layout=False)
 
 
-def _site_grid_size(sites: int) -> tuple[float, float]:
+def _site_grid(sites: int) -> tuple[int, int]:
+    """(columns, rows) of a near-square grid of `sites` panels."""
     columns = math.ceil(math.sqrt(sites))
-    return 3.6 * columns, 2.5 * math.ceil(sites / columns) + 0.5
+    return columns, math.ceil(sites / columns)
+
+
+def _site_grid_size(sites: int) -> tuple[float, float]:
+    columns, rows = _site_grid(sites)
+    return 3.6 * columns, 2.5 * rows + 0.5
 
 
 def _site_axes(fig: Figure, sites: int) -> list:
     """One axes per site, in a near-square grid under a title line: each site in its own arena frame."""
-    columns = math.ceil(math.sqrt(sites))
-    rows = math.ceil(sites / columns)
+    columns, rows = _site_grid(sites)
     return [fig.add_axes((column / columns, 1 - (row + 1) * 0.92 / rows - 0.04, 1 / columns, 0.88 / rows))
             for row, column in (divmod(site, columns) for site in range(sites))]
 
@@ -243,11 +248,8 @@ def trajectories_gif(data: RunData, out: Path, frames: int = GIF_FRAMES, fps: in
     episode = np.arange(len(poses)) * every // data.iterations
     in_last = np.flatnonzero(episode == episode.max())
     picks = in_last[np.unique(np.linspace(0, len(in_last) - 1, min(frames, len(in_last))).astype(int))]
-    fig = new_figure()
+    fig = new_figure() if data.sites == 1 else new_figure(_site_grid_size(data.sites))
     start = in_last[0]
-
-    if data.sites > 1:
-        fig = new_figure(_site_grid_size(data.sites))
 
     def frame(k: int) -> None:
         index = picks[k]
