@@ -15,7 +15,7 @@ from qrts_swarm.cli.common import fail, read_json
 from qrts_swarm.core.tracks import TrackError
 from qrts_swarm.ops.analysis import executors
 from qrts_swarm.ops.analysis import experiments as ops
-from qrts_swarm.ops.analysis import resilience, study
+from qrts_swarm.ops.analysis import resilience, scale, study
 
 
 @click.group()
@@ -145,6 +145,31 @@ def experiment_study(quick, out, jobs, executor, address, dry_run, quiet) -> Non
         results = study.run_study(out_dir, quick=quick, jobs=jobs, progress=not quiet, command=command,
                                   executor=started)
     _print_results(results, ("reproduction_arm", "srp_final", "convergence_iteration", "sharing_speedup"), out_dir)
+
+
+@experiment.command("scale", short_help="Does sharing keep paying as the swarm grows? 1 to 64 robots, over seeds")
+@_grid_options("runs/scale", "CI sizes (under a minute on 2 cores), same pipeline.")
+def experiment_scale(quick, out, jobs, executor, address, dry_run, quiet) -> None:
+    """The scale study (docs/scale.md): Q-RTS against independent learners at 1 to 64 robots (sites of 8 from 16
+    on), a crowded arena and a lossy fleet, over seeds (ops/analysis/scale.py)."""
+    out_dir = _checked_out(out, jobs)
+    protocol = scale.QUICK if quick else scale.FULL
+    if dry_run:
+        runs = scale.plan(protocol)
+        for arm, (sizes, seeds) in scale.arms(protocol).items():
+            click.echo(f"{arm:>12}: N = {', '.join(map(str, sizes))} ({len(seeds)} seeds); "
+                       f"{scale.arm_changes(arm, sizes[-1], protocol)} at N = {sizes[-1]}")
+        click.echo(f"{'grid':>12}: {len(runs)} runs, {sum(s.ticks() for s in runs):,} ticks, "
+                   f"~{scale.estimate_scale_wall_s(protocol, jobs) / 60:,.1f} min with {jobs} worker(s)")
+        return
+    command = " ".join(["qrts-swarm experiment scale", *(["--quick"] if quick else []), "--out",
+                        shlex.quote(str(out_dir)), "--jobs", str(jobs), *_executor_flags(executor, address)])
+    with _started(executor, jobs, address) as started:
+        results = scale.run_scale(out_dir, quick=quick, jobs=jobs, progress=not quiet, command=command,
+                                  executor=started)
+    for key in ("sharing_speedup", "alpha", "knee", "goals"):
+        click.echo(f"{key:>16}: {json.dumps(results[key])}")
+    click.echo(f"{'results':>16}: {out_dir / 'scale.json'}")
 
 
 @experiment.command("resilience", short_help="Learning through bad links: loss, range, churn, the relay, over seeds")

@@ -169,14 +169,17 @@ class PeerViews:
         """Apply the rows sent at `sent` to every receiver they reach; returns ((receiver, origin, state) applied,
         the values they replaced, the values they got)."""
         (sender, origin, state, values, origin_tick), reach = message
+        if self.relay:  # first drop the relayed rows no agent lacks: most of the sweep, same set delivered
+            wanted = (origin_tick > self.ticks.min(axis=0)[origin, state]).nonzero()[0]
+            sender, origin, state, values, origin_tick = (a[wanted] for a in (sender, origin, state, values, origin_tick))
         k, receiver = reach[sender].nonzero()  # receivers in range of each row's sender
         keep = (receiver != sender[k]) & (receiver != origin[k])  # an agent's own rows are never overwritten
         k, receiver = k[keep], receiver[keep]
+        newer = origin_tick[k] > self.ticks[receiver, origin[k], state[k]]  # before the loss: fewer hashes, same set
+        k, receiver = k[newer], receiver[newer]
         if k.size and not self.links.lossless:
             kept = self.links.delivered(sender[k], receiver, "q_rows", sent)
             k, receiver = k[kept], receiver[kept]
-        newer = origin_tick[k] > self.ticks[receiver, origin[k], state[k]]
-        k, receiver = k[newer], receiver[newer]
         if self.relay and k.size > 1:  # one row per (receiver, origin, state): the newest (relayed copies repeat)
             order = np.lexsort((origin_tick[k], state[k], origin[k], receiver))
             k, receiver = k[order], receiver[order]

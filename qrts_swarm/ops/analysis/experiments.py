@@ -185,9 +185,10 @@ def plan(names: list[str], protocol: Protocol, seed: int) -> list[RunSpec]:
 
 
 def estimate_wall_s(runs: list[RunSpec], jobs: int, ticks_per_s: dict[int, float] | None = None) -> float:
-    """Wall time of `runs` on `jobs` workers, largest first to the first free worker (how the pool runs them)."""
+    """Wall time of `runs` on `jobs` workers, each in the order given to the first free worker (how the pool runs
+    them; the plans give them largest first)."""
     free_at = [0.0] * max(1, jobs)
-    for spec in sorted(runs, key=lambda s: -s.estimated_s(ticks_per_s)):
+    for spec in runs:
         worker = free_at.index(min(free_at))
         free_at[worker] += spec.estimated_s(ticks_per_s)
     return max(free_at)
