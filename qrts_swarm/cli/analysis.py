@@ -157,8 +157,11 @@ def experiment_scale(quick, out, jobs, executor, address, dry_run, quiet) -> Non
     if dry_run:
         runs = scale.plan(protocol)
         for arm, (sizes, seeds) in scale.arms(protocol).items():
-            click.echo(f"{arm:>12}: N = {', '.join(map(str, sizes))} ({len(seeds)} seeds); "
-                       f"{scale.arm_changes(arm, sizes[-1], protocol)} at N = {sizes[-1]}")
+            changes = scale.arm_changes(arm, sizes[-1], protocol)
+            if changes.get("links", {}).get("site_loss"):  # 28 pairs at 64: say how many, not each
+                pairs = changes["links"]["site_loss"]
+                changes["links"] = {**changes["links"], "site_loss": f"{pairs[0]['loss']} on each of {len(pairs)} pairs"}
+            click.echo(f"{arm:>12}: N = {', '.join(map(str, sizes))} ({len(seeds)} seeds); {changes} at N = {sizes[-1]}")
         click.echo(f"{'grid':>12}: {len(runs)} runs, {sum(s.ticks() for s in runs):,} ticks, "
                    f"~{scale.estimate_scale_wall_s(protocol, jobs) / 60:,.1f} min with {jobs} worker(s)")
         return
@@ -200,13 +203,15 @@ def _load_results(results_file: str, flag: str = "--results") -> dict[str, Any]:
     results = read_json(results_file, flag)
     if not isinstance(results, dict) or results.get("schema") != ops.RESULTS_SCHEMA:
         fail(f"{flag} {results_file}: not a results.json of `qrts-swarm experiment` (schema {ops.RESULTS_SCHEMA}) "
-             f"nor of `experiment study` (schema {study.STUDY_SCHEMA})")
+             f"nor of `experiment study`, `scale` or `resilience` ({study.STUDY_SCHEMA}, {scale.SCALE_SCHEMA}, "
+             f"{resilience.RESILIENCE_SCHEMA})")
     return results
 
 
 @experiment.command("report")
 @click.option("--results", "results_file", type=click.Path(dir_okay=False), required=True,
-              help="results.json of `experiment study` (or of an `experiment` of the paper).")
+              help="results.json of `experiment study` or `resilience`, scale.json of `experiment scale`, or "
+                   "results.json of an `experiment` of the paper.")
 @click.option("--paper-run", "paper_run_file", type=click.Path(dir_okay=False), default=None,
               help="With a study's results: an `experiment paper` results.json whose Figs. 6, 7 and 10 join the page.")
 @click.option("--out", type=click.Path(dir_okay=False), default="docs/results.md", show_default=True,
@@ -223,6 +228,11 @@ def experiment_report(results_file, paper_run_file, out) -> None:
                  "write it again with `qrts-swarm experiment resilience`")
 
         click.echo(f"wrote {write_resilience_report(results, Path(out))}")
+        return
+    if isinstance(results, dict) and results.get("schema") == scale.SCALE_SCHEMA:
+        from qrts_swarm.ops.analysis.scale_report import write_scale_report
+
+        click.echo(f"wrote {write_scale_report(results, Path(out))}")
         return
     if isinstance(results, dict) and results.get("schema") == study.STUDY_SCHEMA:
         from qrts_swarm.ops.analysis.study_report import write_study_report

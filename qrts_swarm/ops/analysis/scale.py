@@ -5,18 +5,18 @@ seeds, on one arena up to 8 robots and on sites of 8 beyond (issue 25).
     results = run_scale(Path("runs/scale"), quick=True)    # CI sizes
 
 Declared before the data, not tuned after:
-- N = 1, 2, 4, 8, 16, 32, 64 robots: up to SITE_SIZE (8) in one arena, from 16 on N / 8 sites of 8 (Config.sites);
+- N = 1, 2, 4, 8, 16, 32, 64 robots: up to 8 (SITE_SIZE) in one arena, from 16 on N / 8 sites of 8 (Config.sites);
 - arms: `qrts` (Q-RTS with the coordinator) and `independent` (no swarm table) at every N, both the
   reproduction study's arm `figures` (epsilon 0.2, today's default; docs/results.md); `crowd`, Q-RTS with 16
   robots in one arena; `fleet`, 64 robots on 8 sites, p2p with the relay, a 0.5 m radio range inside a site
   and 30 % loss on every link between two sites (no loss inside one);
 - seeds 0-4; the fleet arm seeds 0-1 only, and last: its tick costs ~5x a 64-robot coordinator tick (the relay
-  forwards what it hears, N^2 rows to N receivers), 5 seeds of it would double the grid past 120 minutes;
+  forwards what it hears, N^2 rows to N receivers): 5 seeds of it would take the grid past 120 minutes on 2 cores;
 - 150,000 iterations per run (30 episodes of 5000). The pilot: the reproduction study's 500k curves
   (docs/results.json, 1, 4 and 8 robots, both arms) cut at 150k keep the declared plateau rule below at every
   size, with medians of the convergence iteration within the seeds' spread of the 500k figures;
 - plateau rule, checked on every (arm, N) of the grid: the smoothed MCR's late rise (the mean of its last
-  10 % minus the mean over 60-70 % of the run) is at most PLATEAU_LATE_RISE (a quarter) of its whole rise
+  10 % minus the mean over 60-70 % of the run) is at most a quarter (PLATEAU_LATE_RISE) of its whole rise
   (the convergence rule's MCR_end - MCR_0), median over seeds;
 - convergence: metrics.convergence_iteration (90 % of the rise of the smoothed MCR), per arm and N the median
   over seeds, a seed that never converges later than every seed that does (study.median_iteration); in agent
@@ -24,14 +24,14 @@ Declared before the data, not tuned after:
 - sharing speed-up at N: independent's median over qrts's, and seed by seed; goal >= 1.49 (Matta et al.
   2019) at every N >= 4;
 - alpha: minus the least-squares slope of log(median convergence) on log(N) over N >= 2 in the qrts arm; its
-  95 % interval from BOOTSTRAP resamples of the seeds (with replacement, at every N independently),
+  95 % interval from 2000 (BOOTSTRAP) resamples of the seeds (with replacement, at every N independently),
   percentile; a resample whose median falls on never-converged seeds is left out and counted. Goal: alpha > 0
   with the interval above 0;
 - knee: the first N such that the doubling N -> 2N shortens qrts's median convergence by less than half of
   what N / 2 -> N did (null: none up to 64);
-- Table 2 per site: EVALUATION_EPISODES greedy episodes per seed and start, from random poses in the arena
+- Table 2 per site: 2 greedy episodes per seed and start (ScaleProtocol.evaluation_episodes), from random poses in the arena
   and from poses inside the track; SRP mean over seeds of each seed's mean, each site's alone beside it.
-  Goal: qrts at 64 on 8 sites within SRP_GAP_POINTS (2) of qrts at 8 in one arena (arena start); the crowd
+  Goal: qrts at 64 on 8 sites within 2 points (SRP_GAP_POINTS) of qrts at 8 in one arena (arena start); the crowd
   arm's SRP beside the 16-robot one on 2 sites.
 """
 
