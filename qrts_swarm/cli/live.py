@@ -1,4 +1,5 @@
-"""The live tools over a run's bus: `ctl` (list, spawn, kill, stop, cont), `monitor`, `fault` (ops/live/)."""
+"""The live tools over a run's bus: `ctl` (list, spawn, kill, stop, cont), `monitor`, `fault`, `view`, `dashboard`
+(ops/live/)."""
 
 from __future__ import annotations
 
@@ -177,6 +178,36 @@ def view(run, frames_dir, gif, seconds, interval, session_options) -> None:
             _ops_call(lambda: ops.show(run, interval, session_options))
     except ops.ViewError as exc:
         fail(str(exc))
+    except KeyboardInterrupt:
+        pass
+
+
+def _listen_address(value: str, flag: str = "--listen") -> tuple[str, int]:
+    host, _, port = value.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        fail(f"{flag} {value}: give HOST:PORT, e.g. 127.0.0.1:8765")
+    return host.strip("[]"), int(port)
+
+
+@click.command()
+@click.option("--run", "run", required=True, help="Run directory of a live run (its run.json names the endpoint and track).")
+@click.option("--listen", "http_listen", default="127.0.0.1:8765", show_default=True,
+              help="HOST:PORT the page is served on; loopback unless told (0.0.0.0: every interface, see docs/security.md).")
+@click.option("--allow-control", is_flag=True,
+              help="Buttons for kill, spawn, stop, cont and heal, each request checked against a random token printed here.")
+@bus_options(listen_flag="--zenoh-listen")
+def dashboard(run, http_listen, allow_control, session_options) -> None:
+    """The live run in a browser: every robot, the members, MCR and SRP, the faults, the config (and its stream)."""
+    from qrts_swarm.ops.live.dashboard import Dashboard
+    from qrts_swarm.ops.live.view import ViewError
+
+    host, port = _listen_address(http_listen)
+    try:
+        board = _ops_call(lambda: Dashboard(run, session_options, allow_control=allow_control))
+    except ViewError as exc:
+        fail(str(exc))
+    try:
+        board.serve(host, port, on_ready=lambda url: click.echo(f"dashboard of run {board.ref.run_id}: {url}", err=True))
     except KeyboardInterrupt:
         pass
 

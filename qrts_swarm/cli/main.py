@@ -1,7 +1,7 @@
 """`qrts-swarm`: thin click commands over the engine, nodes and ops layers, one module per family.
 
     cli/run.py       run, world, agent, coordinator, router   (the main job and its process roles)
-    cli/live.py      ctl, monitor, fault                      (a live run's bus: ops/live/)
+    cli/live.py      ctl, monitor, fault, view, dashboard     (a live run's bus: ops/live/)
     cli/analysis.py  experiment, render                       (ops/analysis/)
     cli/bench.py     bench                                    (ops/bench/)
     cli/export.py    export-robotarium                        (ops/export/)
@@ -37,6 +37,7 @@ COMMANDS = {
     "monitor": "qrts_swarm.cli.live:monitor",
     "fault": "qrts_swarm.cli.live:fault",
     "view": "qrts_swarm.cli.live:view",
+    "dashboard": "qrts_swarm.cli.live:dashboard",
     "experiment": "qrts_swarm.cli.analysis:experiment",
     "render": "qrts_swarm.cli.analysis:render",
     "bench": "qrts_swarm.cli.bench:bench",

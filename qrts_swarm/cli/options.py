@@ -83,9 +83,14 @@ def load_config(config_file: str | None, flags: dict[str, Any]) -> Config:
     raise AssertionError("unreachable")
 
 
-def bus_options(command: Callable) -> Callable:
+def bus_options(command: Callable | None = None, *, listen_flag: str = "--listen") -> Callable:
     """--mode/--connect/--listen/--zenoh-config/--lease-ms: the command receives one `session_options`
-    (SessionOptions.from_flags builds and checks it); a bad value is click's usage error, exit code 2."""
+    (SessionOptions.from_flags builds and checks it); a bad value is click's usage error, exit code 2.
+    `listen_flag`: the Zenoh listen flag's name where the command's own --listen means something else
+    (`dashboard --listen` is its HTTP address): `@bus_options(listen_flag="--zenoh-listen")`."""
+    if command is None:
+        return functools.partial(bus_options, listen_flag=listen_flag)
+
     @functools.wraps(command)
     def wrapper(*args, mode, connect, listen, zenoh_config, lease_ms, **kwargs):
         try:
@@ -99,7 +104,7 @@ def bus_options(command: Callable) -> Callable:
                      help="Zenoh mode of this process."),
         click.option("--connect", "-e", multiple=True, metavar="ENDPOINT",
                      help="Endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)."),
-        click.option("--listen", "-l", multiple=True, metavar="ENDPOINT",
+        click.option(listen_flag, *(("-l",) if listen_flag == "--listen" else ()), "listen", multiple=True, metavar="ENDPOINT",
                      help="Endpoint to listen on, e.g. tcp/127.0.0.1:0 (repeatable; default none, router: tcp/127.0.0.1:7447)."),
         click.option("--zenoh-config", type=click.Path(exists=True, dir_okay=False), default=None,
                      help="Zenoh JSON5 config file used as the base; the options above override it."),

@@ -6,6 +6,7 @@ imports only what a node needs: the node's own module is imported inside its com
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Any
 
@@ -26,21 +27,29 @@ SUMMARY_KEYS = ("run_id", "engine", "agents", "iterations", "wall_s", "ticks_per
 @click.option("--out", type=click.Path(file_okay=False), default="runs/latest", show_default=True,
               help="Run directory (run.json, summary.json, rewards, tables, pictures).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
+@click.option("--dashboard", "dashboard_listen", is_flag=False, flag_value="127.0.0.1:8765", default=None,
+              metavar="[HOST:PORT]", help="bus: serve the live dashboard beside the run (default 127.0.0.1:8765); "
+                                          "its URL is printed.")
 @deadline_option("bus, lockstep: seconds a silent live member is waited for.")
-def run(config_file, engine, out, quiet, deadline, **flags) -> None:
+def run(config_file, engine, out, quiet, dashboard_listen, deadline, **flags) -> None:
     """Train the swarm (the main job) and write the run directory."""
     from qrts_swarm.engine.run import verdict
 
     cfg = load_config(config_file, flags)
+    if engine == "inprocess" and dashboard_listen is not None:
+        fail("--dashboard: the dashboard follows a bus run's messages; drop it, or use --engine bus")
     if engine == "inprocess":
         from qrts_swarm.engine.run import run_inprocess
 
         summary = run_inprocess(cfg, Path(out), progress=not quiet)
     else:
+        from qrts_swarm.engine.run import new_run_id
         from qrts_swarm.nodes.launcher import run_bus
 
+        run_id = new_run_id()
         try:
-            summary = run_bus(cfg, Path(out), progress=not quiet, deadline_s=deadline)
+            with _dashboard(Path(out), run_id, dashboard_listen):
+                summary = run_bus(cfg, Path(out), run_id=run_id, progress=not quiet, deadline_s=deadline)
         except RuntimeError as exc:  # a node could not start (the message names the log file)
             fail(str(exc))
     _draw_run_pictures(Path(out))
@@ -50,6 +59,18 @@ def run(config_file, engine, out, quiet, deadline, **flags) -> None:
     click.echo(f"{'the run':>16}: {verdict(summary)}")
     if summary.get("failure"):  # the supervisor gave up: what was learned is written, the run did not finish
         fail(summary["failure"], code=1)
+
+
+def _dashboard(out: Path, run_id: str, listen: str | None):
+    """`--dashboard`: the page beside the bus run (ops/live/dashboard.py), its URL printed; else nothing."""
+    if listen is None:
+        return contextlib.nullcontext()
+    from qrts_swarm.cli.live import _listen_address
+    from qrts_swarm.ops.live.dashboard import beside
+
+    _listen_address(listen, "--dashboard")  # a bad HOST:PORT is one line before the run starts
+    click.echo(f"dashboard: http://{listen}/ (from the run's first tick; log {out / 'logs' / 'dashboard.log'})", err=True)
+    return beside(out, run_id, listen)
 
 
 def _draw_run_pictures(out: Path) -> None:

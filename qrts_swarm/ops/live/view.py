@@ -3,7 +3,7 @@
     view = ArenaView("runs/first")        # joins the bus as a monitor member
     view.poll(0.5)                        # take in the ticks and metrics that arrived
     frame = view.frame()                  # {"time", "tick", "ticks_per_s", "mcr", "members", "partition",
-                                          #  "robots": [{"id", "pose", "state", "group"}]}
+                                          #  "faults", "robots": [{"id", "pose", "state", "group"}]}
     view.draw(fig)                        # the arena, the track, every robot with its id and heading
 
 A robot's state: `learning` (its token alive, in the tick's lockstep, no robot within the nearby
@@ -12,7 +12,9 @@ world's last tick did not list it: it left the lockstep and came back, or the wo
 episodes of its membership), `gone` (its token vanished; drawn where it was last seen). A joining
 agent shows once the world lists it (its first pose). The world's `tick` carries the members' poses, so what the view shows is
 what the agents were told, within one tick. Fault directives (`qrts-swarm fault`) are read too: a
-partition draws each group's robots with its own outline colour and lists the groups; `heal` clears.
+partition draws each group's robots with its own outline colour and lists the groups; `faults` lists every
+directive since the last `heal`, which clears both. `inside_robot_ticks / robot_ticks` counts eq. 5 (SRP) over
+every tick taken in.
 """
 
 from __future__ import annotations
@@ -58,6 +60,8 @@ class ArenaView:
         self.faults = Inbox()
         self.monitor.bus.subscribe(keys.fault(ref.run_id), "fault", self.faults)
         self.partition: list[list[str]] = []  # the groups of the last partition directive (healed: none)
+        self.faults_active: list[dict[str, Any]] = []  # every directive since the last heal: {"op", "args", "time"}
+        self.inside_robot_ticks = self.robot_ticks = 0  # over every tick taken in: eq. 5's counts
         self.latest: dict[str, Any] | None = None
         self._world_joined: float | None = None
         self.last_pose: dict[str, np.ndarray] = {}  # every agent ever listed: where it was last seen
@@ -71,14 +75,19 @@ class ArenaView:
         for _, message in items:
             if self.latest is None or message["tick"] > self.latest["tick"]:
                 self.latest = message
+            self.inside_robot_ticks += int(np.count_nonzero(message["inside"]))
+            self.robot_ticks += len(message["agents"])
         if self.latest is not None:
             for i, agent in enumerate(self.latest["agents"]):
                 self.last_pose[agent] = np.asarray(self.latest["poses"])[:, i]
         for _, directive in self.faults.drain():
             if directive["op"] == "partition":
                 self.partition = [[str(m) for m in group] for group in directive["args"].get("groups", [])]
-            elif directive["op"] == "heal":
-                self.partition = []
+            if directive["op"] == "heal":
+                self.partition, self.faults_active = [], []
+            elif not any(f["request_id"] == directive.get("request_id") for f in self.faults_active):  # resent: once
+                self.faults_active.append({"op": directive["op"], "args": directive["args"], "time": round(time.time(), 3),
+                                           "request_id": directive.get("request_id")})
         self.monitor.poll()
         return len(items)
 
@@ -99,7 +108,8 @@ class ArenaView:
         world = self.monitor.latest.get(("world", keys.WORLD_ID), {})
         return {"time": round(time.time(), 3), "tick": None if self.latest is None else int(self.latest["tick"]),
                 "ticks_per_s": world.get("ticks_per_s"),
-                "mcr": world.get("mcr"), "members": sorted(alive), "partition": self.partition, "robots": robots}
+                "mcr": world.get("mcr"), "members": sorted(alive), "partition": self.partition,
+                "faults": [{k: f[k] for k in ("op", "args", "time")} for f in self.faults_active], "robots": robots}
 
     def draw(self, fig, frame: dict[str, Any] | None = None) -> dict[str, Any]:
         """Draw `frame` (default: the current one) on `fig`; returns it."""
