@@ -145,3 +145,27 @@ def test_dry_run_prints_the_grid_and_trains_nothing(tmp_path):
     assert result.exit_code == 0, result.output
     assert "77 runs" in result.output and "min with 2 worker(s)" in result.output
     assert not (tmp_path / "never").exists()
+
+
+def test_finished_only_reports_a_grid_cut_short_without_training(quick_scale, tmp_path):
+    import shutil
+
+    out, _ = quick_scale
+    cut = tmp_path / "cut"
+    shutil.copytree(out, cut)
+    gone = [scale.run_name("fleet", scale.QUICK.fleet, 0), scale.run_name("qrts", 2, 1)]
+    for name in gone:
+        (cut / "runs" / f"{name}.json").unlink()
+    result = CliRunner().invoke(cli, ["experiment", "scale", "--quick", "--out", str(cut), "--finished-only", "--quiet"])
+    assert result.exit_code == 0, result.output
+    results = json.loads((cut / "scale.json").read_text())
+    assert results["complete"] is False and sorted(results["missing_runs"]) == sorted(gone)
+    assert not (cut / "runs" / f"{gone[0]}.json").exists()  # nothing was trained
+    assert "fleet" not in results["n"][str(scale.QUICK.fleet)] and "qrts" not in results["n"]["2"]
+    assert "2" not in results["sharing_speedup"] and results["goals"]["sharing"]["met"] is None
+    assert results["goals"]["alpha"]["met"] is None and 2 not in results["alpha"]["fitted_n"]
+    page = tmp_path / "cut.md"
+    assert CliRunner().invoke(cli, ["experiment", "report", "--results", str(cut / "scale.json"),
+                                    "--out", str(page)]).exit_code == 0
+    text = page.read_text()
+    assert "INCOMPLETE GRID: 2 of" in text and text.count("**not judged yet**") == 2 and "not run yet" in text

@@ -149,7 +149,9 @@ def experiment_study(quick, out, jobs, executor, address, dry_run, quiet) -> Non
 
 @experiment.command("scale", short_help="Does sharing keep paying as the swarm grows? 1 to 64 robots, over seeds")
 @_grid_options("runs/scale", "CI sizes (under a minute on 2 cores), same pipeline.")
-def experiment_scale(quick, out, jobs, executor, address, dry_run, quiet) -> None:
+@click.option("--finished-only", is_flag=True,
+              help="Train nothing: scale.json and the figures from the runs already finished (a grid running or cut short).")
+def experiment_scale(quick, out, jobs, executor, address, dry_run, quiet, finished_only) -> None:
     """The scale study (docs/scale.md): Q-RTS against independent learners at 1 to 64 robots (sites of 8 from 16
     on), a crowded arena and a lossy fleet, over seeds (ops/analysis/scale.py)."""
     out_dir = _checked_out(out, jobs)
@@ -169,7 +171,7 @@ def experiment_scale(quick, out, jobs, executor, address, dry_run, quiet) -> Non
                         shlex.quote(str(out_dir)), "--jobs", str(jobs), *_executor_flags(executor, address)])
     with _started(executor, jobs, address) as started:
         results = scale.run_scale(out_dir, quick=quick, jobs=jobs, progress=not quiet, command=command,
-                                  executor=started)
+                                  executor=started, finished_only=finished_only)
     for key in ("sharing_speedup", "alpha", "knee", "goals"):
         click.echo(f"{key:>16}: {json.dumps(results[key])}")
     click.echo(f"{'results':>16}: {out_dir / 'scale.json'}")

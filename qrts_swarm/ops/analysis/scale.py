@@ -49,7 +49,7 @@ import numpy as np
 
 from qrts_swarm.engine import rundir
 from qrts_swarm.ops.analysis import executors
-from qrts_swarm.ops.analysis.experiments import JOBS, RunSpec, estimate_wall_s, run_resumable
+from qrts_swarm.ops.analysis.experiments import JOBS, RunSpec, estimate_wall_s, finished_run, run_resumable
 from qrts_swarm.ops.analysis.study import REPRODUCTION_ARM, SHARING_ANCHOR, Arm, log_invocation, median_iteration, \
     _ratio, _spread
 
@@ -138,16 +138,22 @@ def estimate_scale_wall_s(protocol: ScaleProtocol, jobs: int) -> float:
 
 
 def run_scale(out: Path, *, quick: bool = False, jobs: int = JOBS, progress: bool = True, command: str = "",
-              executor: executors.Executor | None = None) -> dict[str, Any]:
-    """Run (or resume) the grid into <out>/runs/, then write <out>/scale.json and the figures."""
+              executor: executors.Executor | None = None, finished_only: bool = False) -> dict[str, Any]:
+    """Run (or resume) the grid into <out>/runs/, then write <out>/scale.json and the figures. `finished_only`:
+    train nothing, assemble the runs already finished (a grid still running, or cut short: `missing_runs`)."""
     protocol = QUICK if quick else FULL
     start = time.perf_counter()
-    executor = executor or executors.LocalExecutor(jobs)
-    run_results, reused = run_resumable(plan(protocol), out / "runs", jobs, progress, executor=executor)
+    if finished_only:
+        executor = None
+        run_results = {spec.name: done for spec in plan(protocol) if (done := finished_run(out / "runs", spec))}
+        reused = sorted(run_results)
+    else:
+        executor = executor or executors.LocalExecutor(jobs)
+        run_results, reused = run_resumable(plan(protocol), out / "runs", jobs, progress, executor=executor)
     wall_s = time.perf_counter() - start
     results = assemble(run_results, protocol, quick=quick, command=command)
     results["wall_s"] = round(wall_s, 1)
-    results["executor"] = executor.describe()
+    results["executor"] = executor.describe() if executor is not None else None
     results["reused_runs"] = reused
     results["invocations"] = log_invocation(out / "invocations.json", command, wall_s,
                                              sorted(set(run_results) - set(reused)))
@@ -236,20 +242,25 @@ def knee(medians: dict[int, float | None]) -> int | None:
 def assemble(run_results: dict[str, dict[str, Any]], protocol: ScaleProtocol, *, quick: bool,
              command: str) -> dict[str, Any]:
     by_n: dict[str, dict[str, Any]] = {}
+    missing = [spec.name for spec in plan(protocol) if spec.name not in run_results]
     for arm, (sizes, seeds) in arms(protocol).items():
         for n in sizes:
+            if any(run_name(arm, n, s) in missing for s in seeds):
+                continue  # an (arm, N) is reported once all its seeds have run
             runs = [run_results[run_name(arm, n, s)] for s in seeds]
             entry = _arm_at(runs, n, runs[0]["spec"]["changes"]["sites"])
             entry["config"] = arm_changes(arm, n, protocol)
             by_n.setdefault(str(n), {})[arm] = entry
-    qrts = {n: by_n[str(n)]["qrts"]["convergence_iteration"] for n in protocol.agents}
-    independent = {n: by_n[str(n)]["independent"]["convergence_iteration"] for n in protocol.agents}
+    both = [n for n in protocol.agents if {"qrts", "independent"} <= set(by_n.get(str(n), {}))]
+    qrts = {n: by_n[str(n)]["qrts"]["convergence_iteration"] for n in both}
+    independent = {n: by_n[str(n)]["independent"]["convergence_iteration"] for n in both}
     speedup = {str(n): {"median": _ratio(independent[n]["median"], qrts[n]["median"]),
                         "by_seed": [_ratio(i, q) for i, q in zip(independent[n]["by_seed"], qrts[n]["by_seed"])]}
-               for n in protocol.agents}
-    fitted = alpha({n: qrts[n]["by_seed"] for n in protocol.agents}, np.random.default_rng(0))
+               for n in both}
+    fitted = alpha({n: qrts[n]["by_seed"] for n in both}, np.random.default_rng(0))
     big, one_site = max(protocol.agents), protocol.site_size
-    srp_big, srp_site = by_n[str(big)]["qrts"]["srp_final"]["mean"], by_n[str(one_site)]["qrts"]["srp_final"]["mean"]
+    srp_big, srp_site = (by_n.get(str(n), {}).get("qrts", {}).get("srp_final", {}).get("mean") for n in (big, one_site))
+    gap = None if srp_big is None or srp_site is None else round(srp_site - srp_big, 3)
     goals = {
         "sharing": {"rule": f"speed-up >= {SHARING_ANCHOR} at every N >= 4",
                     "short": {n: s["median"] for n, s in speedup.items()
@@ -259,9 +270,11 @@ def assemble(run_results: dict[str, dict[str, Any]], protocol: ScaleProtocol, *,
                   and fitted["ci95"][0] > 0},
         "sites_srp": {"rule": f"qrts at {big} on {protocol.sites(big)} sites within {SRP_GAP_POINTS:g} points of qrts "
                               f"at {one_site} in one arena (arena start)",
-                      "gap_points": round(srp_site - srp_big, 3), "met": srp_site - srp_big <= SRP_GAP_POINTS},
+                      "gap_points": gap, "met": None if gap is None else gap <= SRP_GAP_POINTS},
     }
-    goals["sharing"]["met"] = not goals["sharing"]["short"]
+    goals["sharing"]["met"] = not goals["sharing"]["short"] if len(both) == len(protocol.agents) else None
+    if len(both) < len(protocol.agents):
+        goals["alpha"]["met"] = None  # judged on the whole grid only
     return {
         "schema": SCALE_SCHEMA,
         "command": command,
@@ -272,10 +285,12 @@ def assemble(run_results: dict[str, dict[str, Any]], protocol: ScaleProtocol, *,
         "host": socket.gethostname(),
         "cpu_s": round(sum(r["train_wall_s"] + r["evaluation"]["wall_s"] + r["evaluation_track"]["wall_s"]
                            for r in run_results.values()), 1),
+        "complete": not missing,
         "n": by_n,
         "sharing_speedup": speedup,
         "alpha": fitted,
-        "knee": knee({n: qrts[n]["median"] for n in protocol.agents}),
+        "knee": knee({n: qrts[n]["median"] for n in both}),
         "goals": goals,
+        "missing_runs": missing,
         "runs": run_results,
     }

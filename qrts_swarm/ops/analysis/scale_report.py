@@ -70,13 +70,16 @@ def _points(ax, results, arm: str, key: str, scale_by_n: bool = False) -> None:
     xs, medians = [], []
     for n in sizes:
         entry = _entry(results, arm, n)
+        if entry is None:  # not run yet
+            continue
         factor = n if scale_by_n else 1
         seeds = [v * factor for v in entry[key]["by_seed"] if v is not None]
         ax.plot(np.full(len(seeds), n * OFFSET[arm]), seeds, marker, color=colour, alpha=0.3, ms=4)
         if entry[key]["median"] is not None:
             xs.append(n * OFFSET[arm])
             medians.append(entry[key]["median"] * factor)
-    ax.plot(xs, medians, marker + ("-" if len(xs) > 1 else ""), color=colour, label=f"{label} (median)", ms=7)
+    if xs:
+        ax.plot(xs, medians, marker + ("-" if len(xs) > 1 else ""), color=colour, label=f"{label} (median)", ms=7)
 
 
 def _convergence(results) -> Any:
@@ -99,7 +102,7 @@ def _convergence(results) -> Any:
 
 def _speedup(results) -> Any:
     fig, ax = _subplots((6.4, 4.2))
-    sizes = _sizes(results)
+    sizes = [int(n) for n in results["sharing_speedup"]]
     for n in sizes:
         seeds = [v for v in results["sharing_speedup"][str(n)]["by_seed"] if v is not None]
         ax.plot(np.full(len(seeds), n), seeds, "o", color="tab:blue", alpha=0.3, ms=4)
@@ -124,10 +127,10 @@ def _curves(results) -> Any:
     fig, axes = _subplots((4.0 * columns, 3.2 * rows), rows, columns, squeeze=False)
     for ax, n in zip(axes.flat, sizes):
         arms = ["qrts", "independent", *(arm for arm in ("crowd", "fleet") if results["protocol"][arm] == n)]
-        for arm in arms:
+        for arm in (a for a in arms if _entry(results, a, n) is not None):
             runs = [results["runs"][name] for name in sorted(results["runs"]) if name.startswith(f"{arm}_n{n}_s")]
             _band(ax, runs[0]["mcr_iteration"], [r["mcr_smoothed"] for r in runs], ARM_STYLE[arm][2], ARM_STYLE[arm][0])
-        sites = _entry(results, "qrts", n)["sites"]
+        sites = 1 if n <= results["protocol"]["site_size"] else -(-n // results["protocol"]["site_size"])
         ax.set_title(f"N = {n}" + (f" on {sites} sites" if sites > 1 else ""), fontsize=9)
         ax.set_xscale("log")
         ax.grid(alpha=0.3)
@@ -145,6 +148,9 @@ def _table2(results) -> Any:
         for arm, (colour, marker, label) in ARM_STYLE.items():
             sizes = _sizes(results) if arm in ("qrts", "independent") else \
                 [results["protocol"]["crowd" if arm == "crowd" else "fleet"]]
+            sizes = [n for n in sizes if _entry(results, arm, n) is not None]
+            if not sizes:
+                continue
             entries = [_entry(results, arm, n) for n in sizes]
             ax.errorbar([n * OFFSET[arm] for n in sizes], [e[key]["mean"] for e in entries], yerr=[e[key]["std"] for e in entries],
                         fmt=marker + ("-" if len(sizes) > 1 else ""), color=colour, capsize=3, label=label)
@@ -200,7 +206,9 @@ def declared_rules() -> list[str]:
 
 def headline(results: dict[str, Any]) -> str:
     """The result in two sentences (README quotes it)."""
-    sizes = _sizes(results)
+    sizes = [int(n) for n in results["sharing_speedup"]]  # both arms run
+    if not sizes:
+        return "No swarm size has both arms finished yet"
     a, goals, knee = results["alpha"], results["goals"], results["knee"]
     conv = {n: _entry(results, "qrts", n)["convergence_iteration"]["median"] for n in sizes}
     ci = "" if a["ci95"] is None else f" (95 % interval {a['ci95'][0]:.2f} to {a['ci95'][1]:.2f})"
@@ -212,21 +220,27 @@ def headline(results: dict[str, Any]) -> str:
     speedups = [results["sharing_speedup"][str(n)]["median"] for n in sizes if n >= 4]
     known = [s for s in speedups if s is not None]
     gap = goals["sites_srp"]["gap_points"]
+    sites = "" if gap is None else (f", and {big} robots on {_entry(results, 'qrts', big)['sites']} sites end "
+                                     f"{abs(gap):.1f} points of greedy SRP {'below' if gap >= 0 else 'above'} "
+                                     f"{site_size} in one arena")
     second = (f"sharing beats independent learners by {min(known):.2f}x to {max(known):.2f}x at N >= 4 "
-              f"({'at least' if goals['sharing']['met'] else 'not always'} the {scale.SHARING_ANCHOR}x of Matta et al. "
-              f"2019), and {big} robots on {_entry(results, 'qrts', big)['sites']} sites end {abs(gap):.1f} points of "
-              f"greedy SRP {'below' if gap >= 0 else 'above'} {site_size} in one arena"
-              ) if known else "no speed-up could be computed"
+              f"({'at least' if all(k >= scale.SHARING_ANCHOR for k in known) else 'not always'} the "
+              f"{scale.SHARING_ANCHOR}x of Matta et al. 2019){sites}") if known else "no speed-up could be computed"
     return f"{first}; {second}."
 
 
 def render_scale(results: dict[str, Any], figures: str) -> str:
     protocol, goals, a = results["protocol"], results["goals"], results["alpha"]
-    sizes = _sizes(results)
     lines = ["# Does sharing keep paying as the swarm grows?", ""]
     if results["quick"]:
         lines += ["> **QUICK RUN (CI sizes).** These numbers only show the pipeline works. The study's numbers come "
                   f"from `{SCALE_COMMAND}`.", ""]
+    if not results.get("complete", True):
+        missing = results["missing_runs"]
+        lines += [f"> **INCOMPLETE GRID: {len(missing)} of {len(results['runs']) + len(missing)} runs have not run yet** "
+                  f"({', '.join(sorted({m.rsplit('_s', 1)[0] for m in missing}))}). What is below is every (arm, N) whose "
+                  "seeds have all finished; the goals that need the whole grid are not judged yet. The same command "
+                  "resumes the grid.", ""]
     lines += [
         "Generated by `qrts-swarm experiment report` from `docs/scale.json`; do not edit by hand.", "",
         f"**{headline(results)}**", "",
@@ -240,21 +254,24 @@ def render_scale(results: dict[str, Any], figures: str) -> str:
         "episode(s) per seed and start, of every robot of every site", ""]
     lines += ["## Goals", "", "| goal (declared before the data) | result | verdict |", "|---|---|---|"]
     short = goals["sharing"]["short"]
+    pending = "**not judged yet**: the grid is incomplete"
     lines.append(f"| {goals['sharing']['rule']} | " + ", ".join(
         f"{n}: {_x(s['median'])}" for n, s in results["sharing_speedup"].items() if int(n) >= 4) + " | "
-        + ("**met**" if goals["sharing"]["met"] else "**not met** at N = " + ", ".join(
-            f"{n} (short by {scale.SHARING_ANCHOR - v:.2f}x)" if v is not None else f"{n} (a median never converged)"
-            for n, v in short.items())) + " |")
+        + (pending if goals["sharing"]["met"] is None else "**met**" if goals["sharing"]["met"] else "**not met** at N = "
+           + ", ".join(f"{n} (short by {scale.SHARING_ANCHOR - v:.2f}x)" if v is not None else
+                       f"{n} (a median never converged)" for n, v in short.items())) + " |")
     ci = "—" if a["ci95"] is None else f"[{a['ci95'][0]:.3f}, {a['ci95'][1]:.3f}]"
     lines.append(f"| {goals['alpha']['rule']} | alpha = {a['estimate']} (95 % {ci}; fitted at N = "
                  f"{', '.join(map(str, a['fitted_n']))}; {a['resamples_undefined']} of {a['resamples']} resamples "
-                 f"undefined) | {'**met**' if goals['alpha']['met'] else '**not met**'} |")
+                 f"undefined) | {pending if goals['alpha']['met'] is None else '**met**' if goals['alpha']['met'] else '**not met**'} |")
     gap = goals["sites_srp"]["gap_points"]
-    lines.append(f"| {goals['sites_srp']['rule']} | {abs(gap):.2f} points {'below' if gap >= 0 else 'above'} | "
-                 + ("**met**" if goals["sites_srp"]["met"] else
+    lines.append(f"| {goals['sites_srp']['rule']} | " + ("—" if gap is None else f"{abs(gap):.2f} points "
+                                                             f"{'below' if gap >= 0 else 'above'}") + " | "
+                 + (pending if gap is None else "**met**" if goals["sites_srp"]["met"] else
                     f"**not met**, short by {gap - scale.SRP_GAP_POINTS:.2f} points") + " |")
+    run_sizes = [int(n) for n in results["sharing_speedup"]]
     lines += ["", f"The knee (first N whose doubling gains less than half of the doubling before): "
-              f"**{results['knee'] if results['knee'] is not None else 'none up to ' + str(sizes[-1])}**.", ""]
+              f"**{results['knee'] if results['knee'] is not None else f'none up to {max(run_sizes, default=0)}'}**.", ""]
     lines += _by_n(results) + _sites(results) + _plateau(results)
     lines += ["## The protocol (declared before the data)", "", *declared_rules(), ""]
     lines += ["## Figures", ""] + [f"![{name}]({figures}/{name})\n" for name in SCALE_FIGURES.values()]
@@ -272,7 +289,7 @@ def _by_n(results) -> list[str]:
             "SRP: Table 2, greedy, mean ± std across seeds.", "",
             "| N | sites | Q-RTS convergence | independent | speed-up (by seed) | Q-RTS agent experience | "
             "Q-RTS SRP, arena / track | independent SRP, arena / track |", "|---|---|---|---|---|---|---|---|"]
-    for n in _sizes(results):
+    for n in map(int, results["sharing_speedup"]):  # the sizes with both arms run
         q, i = _entry(results, "qrts", n), _entry(results, "independent", n)
         s = results["sharing_speedup"][str(n)]
         rows.append(f"| {n} | {q['sites']} | {_it(q['convergence_iteration']['median'])} "
@@ -296,14 +313,21 @@ def _sites(results) -> list[str]:
                            (f"Q-RTS, sites of {p['site_size']}", coordinated, p["fleet"]),
                            (f"fleet: relay, {links['comm_range']:g} m, {links['inter_site_loss']:.0%} between sites", fleet,
                             p["fleet"])):
+        if entry is None:
+            rows.append(f"| {name} | {n} | | | not run yet | | |")
+            continue
         by_site = ", ".join(f"{v:.1f}" for v in entry.get("srp_final_by_site", [])) or "—"
         rows.append(f"| {name} | {n} | {entry['sites']} | {len(entry['convergence_iteration']['by_seed'])} | "
                     f"{_it(entry['convergence_iteration']['median'])} ({_seeds(entry['convergence_iteration']['by_seed'])}) | "
                     f"{_srp(entry)} / {_srp(entry, 'srp_final_track')} | {by_site} |")
-    rows += ["", f"The crowd's loss: {spread['srp_final']['mean'] - crowd['srp_final']['mean']:+.1f} points of greedy SRP "
-             f"(arena start) against the same {p['crowd']} robots on sites of {p['site_size']}; the fleet's: "
-             f"{coordinated['srp_final']['mean'] - fleet['srp_final']['mean']:+.1f} points against the coordinator's "
-             f"{p['fleet']}.", ""]
+    losses = []
+    if crowd is not None and spread is not None:
+        losses.append(f"the crowd's loss: {spread['srp_final']['mean'] - crowd['srp_final']['mean']:+.1f} points of "
+                      f"greedy SRP (arena start) against the same {p['crowd']} robots on sites of {p['site_size']}")
+    if fleet is not None and coordinated is not None:
+        losses.append(f"the fleet's: {coordinated['srp_final']['mean'] - fleet['srp_final']['mean']:+.1f} points against "
+                      f"the coordinator's {p['fleet']}")
+    rows += ["", ("; ".join(losses) + ".").capitalize() if losses else "", ""]
     return rows
 
 
