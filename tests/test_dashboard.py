@@ -137,6 +137,10 @@ def test_without_allow_control_the_page_has_no_control(tmp_path):
         with urllib.request.urlopen(url, timeout=30) as response:  # the page itself: the package's, nothing fetched
             page = response.read().decode()
         assert "dashboard.js" in page and "http" not in page.replace("http-equiv", "")
+        rebound = urllib.request.Request(url + "api/frame", headers={"Host": "attacker.example"})
+        with pytest.raises(urllib.error.HTTPError) as refused:  # DNS rebinding: a foreign Host is refused
+            urllib.request.urlopen(rebound, timeout=30)
+        assert refused.value.code == 400
         with urllib.request.urlopen(url + "api/stream", timeout=30) as stream:  # Server-Sent Events of JSON frames
             assert stream.headers["content-type"].startswith("text/event-stream")
             frames = []

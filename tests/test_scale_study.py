@@ -48,6 +48,7 @@ def test_knee_is_the_first_doubling_that_gains_less_than_half_the_one_before():
     assert scale.knee({1: 100, 2: 50, 4: 25, 8: 20, 16: 18}) == 4  # 4 -> 8 gains 5 < 25 / 2
     assert scale.knee({1: 100, 2: 90, 4: 40, 8: 35}) == 4  # 2 -> 4 gains 50 over 10 before: not a knee at 2
     assert scale.knee({1: 100, 2: None, 4: 40, 8: 39, 16: 38.9}) == 8  # a never-converged median skips its triple
+    assert scale.knee({1: 100, 4: 50, 8: 45, 16: 44}) == 8  # 2 not run yet: (1, 4, 8) is no pair of doublings
 
 
 def test_alpha_recovers_a_known_exponent_with_an_interval_over_seeds():
@@ -61,6 +62,8 @@ def test_alpha_recovers_a_known_exponent_with_an_interval_over_seeds():
     assert abs(flat["estimate"]) < 1e-9 and flat["ci95"][0] < 0 < flat["ci95"][1]  # no trend: the interval holds 0
     never = scale.alpha({2: [10, None, None, None, 12], 4: [5, 6, 7, 8, 9]}, np.random.default_rng(0), resamples=200)
     assert never["estimate"] is None and never["fitted_n"] == [4] and never["resamples_undefined"] > 0
+    one = scale.alpha({1: [9, 9, 9], 2: [5, 6, 7]}, np.random.default_rng(0), resamples=50)  # a grid just begun
+    assert one["estimate"] is None and one["ci95"] is None
 
 
 def _run(curve: np.ndarray, window: int = 100) -> dict:
@@ -168,4 +171,4 @@ def test_finished_only_reports_a_grid_cut_short_without_training(quick_scale, tm
     assert CliRunner().invoke(cli, ["experiment", "report", "--results", str(cut / "scale.json"),
                                     "--out", str(page)]).exit_code == 0
     text = page.read_text()
-    assert "INCOMPLETE GRID: 2 of" in text and text.count("**not judged yet**") == 2 and "not run yet" in text
+    assert "INCOMPLETE GRID: 2 of" in text and text.count("**not judged yet**") == 3 and "not run yet" in text  # + knee

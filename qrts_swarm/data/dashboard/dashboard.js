@@ -116,7 +116,8 @@ async function control(op, node) {
     method: "POST", headers: { "Content-Type": "application/json", Authorization: `Bearer ${token}` },
     body: JSON.stringify({ op, id: node }),
   });
-  const answer = await response.json();
+  let answer;
+  try { answer = await response.json(); } catch { answer = { ok: false, error: `HTTP ${response.status}` }; }
   $("control-result").textContent = answer.ok ? `${op} ${node ?? ""}: done` : `${op}: ${answer.error}`;
 }
 

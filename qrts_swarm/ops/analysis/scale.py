@@ -216,7 +216,7 @@ def alpha(by_seed: dict[int, list[int | None]], rng: np.random.Generator, resamp
     fitted = [n for n in sizes if medians[n] is not None]
     estimate = -log_slope(fitted, [medians[n] for n in fitted]) if len(fitted) >= 2 else None
     draws, undefined = [], 0
-    for _ in range(resamples):
+    for _ in range(resamples if len(sizes) >= 2 else 0):  # a line needs two sizes
         resampled = [median_iteration(list(rng.choice(np.asarray(by_seed[n], dtype=object), len(by_seed[n]))))
                      for n in sizes]
         if any(m is None for m in resampled):
@@ -232,8 +232,8 @@ def knee(medians: dict[int, float | None]) -> int | None:
     """The first N at which doubling to 2N gains less than half of what N / 2 -> N gained (iterations)."""
     sizes = sorted(medians)
     for before, n, after in zip(sizes, sizes[1:], sizes[2:]):
-        if None in (medians[before], medians[n], medians[after]):
-            continue
+        if None in (medians[before], medians[n], medians[after]) or not before * 2 == n == after // 2:
+            continue  # a never-converged median, or a size missing from a grid still running
         if medians[n] - medians[after] < 0.5 * (medians[before] - medians[n]):
             return n
     return None

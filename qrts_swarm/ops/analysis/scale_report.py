@@ -213,6 +213,7 @@ def headline(results: dict[str, Any]) -> str:
     conv = {n: _entry(results, "qrts", n)["convergence_iteration"]["median"] for n in sizes}
     ci = "" if a["ci95"] is None else f" (95 % interval {a['ci95'][0]:.2f} to {a['ci95'][1]:.2f})"
     site_size, big = results["protocol"]["site_size"], sizes[-1]
+    largest = max(results["protocol"]["agents"])  # the sites goal's swarm, whatever has run
     first = (f"Q-RTS's convergence goes as N^-alpha with alpha = {a['estimate']:.2f}{ci} over {a['fitted_n'][0]} to "
              f"{a['fitted_n'][-1]} robots, {_it(conv[sizes[0]])} iterations at {sizes[0]} and {_it(conv[big])} at {big}"
              + (f", the knee at {knee} robots" if knee is not None else ", with no knee")
@@ -220,7 +221,7 @@ def headline(results: dict[str, Any]) -> str:
     speedups = [results["sharing_speedup"][str(n)]["median"] for n in sizes if n >= 4]
     known = [s for s in speedups if s is not None]
     gap = goals["sites_srp"]["gap_points"]
-    sites = "" if gap is None else (f", and {big} robots on {_entry(results, 'qrts', big)['sites']} sites end "
+    sites = "" if gap is None else (f", and {largest} robots on {_entry(results, 'qrts', largest)['sites']} sites end "
                                      f"{abs(gap):.1f} points of greedy SRP {'below' if gap >= 0 else 'above'} "
                                      f"{site_size} in one arena")
     second = (f"sharing beats independent learners by {min(known):.2f}x to {max(known):.2f}x at N >= 4 "
@@ -270,8 +271,10 @@ def render_scale(results: dict[str, Any], figures: str) -> str:
                  + (pending if gap is None else "**met**" if goals["sites_srp"]["met"] else
                     f"**not met**, short by {gap - scale.SRP_GAP_POINTS:.2f} points") + " |")
     run_sizes = [int(n) for n in results["sharing_speedup"]]
-    lines += ["", f"The knee (first N whose doubling gains less than half of the doubling before): "
-              f"**{results['knee'] if results['knee'] is not None else f'none up to {max(run_sizes, default=0)}'}**.", ""]
+    lines += ["", "The knee (first N whose doubling gains less than half of the doubling before): "
+              + ("**not judged yet**" if not results.get("complete", True) else
+                 f"**{results['knee'] if results['knee'] is not None else f'none up to {max(run_sizes, default=0)}'}**")
+              + ".", ""]
     lines += _by_n(results) + _sites(results) + _plateau(results)
     lines += ["## The protocol (declared before the data)", "", *declared_rules(), ""]
     lines += ["## Figures", ""] + [f"![{name}]({figures}/{name})\n" for name in SCALE_FIGURES.values()]

@@ -40,7 +40,8 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from qrts_swarm.bus import SessionOptions
-from qrts_swarm.ops.live.control import OpsError, RunRef, resolve
+from qrts_swarm.bus.session import wait_for_listener
+from qrts_swarm.ops.live.control import OpsError, resolve
 from qrts_swarm.ops.live.view import ArenaView
 
 log = logging.getLogger("qrts_swarm.ops.live.dashboard")
@@ -48,6 +49,7 @@ POLL_S = 0.2  # the bus is read this often: a kill shows within POLL_S + STREAM_
 STREAM_S = 0.5
 CURVE_POINTS = 2000
 CONTROL_OPS = ("kill", "spawn", "stop", "cont", "heal")
+LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
 PAGE_FILES = {"/": ("index.html", "text/html"), "/dashboard.js": ("dashboard.js", "text/javascript"),
               "/dashboard.css": ("dashboard.css", "text/css")}
 
@@ -82,15 +84,16 @@ class Curves:
 class Dashboard:
     """The run's latest frame, kept up to date by a poller thread, and the app that serves it."""
 
-    def __init__(self, run: str | os.PathLike | RunRef, options: SessionOptions | None = None, *,
+    def __init__(self, run: str | os.PathLike, options: SessionOptions | None = None, *,
                  allow_control: bool = False, token: str | None = None):
-        self.ref = run if isinstance(run, RunRef) else resolve(run, options.connect if options else ())
+        self.ref = resolve(run, options.connect if options else ())
         self.run, self.options = run, options
         self.view = ArenaView(self.ref, options)
         self.cfg = json.loads((self.ref.out / "run.json").read_text())["config"]
         self.allow_control = allow_control
         self.token = token or (secrets.token_urlsafe(24) if allow_control else None)
         self.curves = Curves()
+        self.hosts = ["*"]  # the Host headers served (serve() narrows them to its address)
         self.srp: float | None = None  # eq. 5 over the ticks between the curves' last two points
         self.frame: dict[str, Any] = {}
         self.rejected = 0  # bad requests, for the log and the page's footer
@@ -99,6 +102,7 @@ class Dashboard:
         self._counted = (0, 0)  # (inside robot-ticks, robot-ticks) at the curves' last point
         self._world_report = None  # the time of the world's metrics behind the curves' last point
         self._faults = None  # the control session, opened at the first control request
+        self._control_lock = threading.Lock()  # requests run in a thread pool: one session, one request at a time
         self._poller = threading.Thread(target=self._poll_loop, name="dashboard-poller", daemon=True)
 
     # ---- the bus side ----
@@ -106,7 +110,7 @@ class Dashboard:
     def _poll_loop(self) -> None:
         next_at = time.monotonic()
         while not self._stop.is_set():
-            next_at += POLL_S
+            next_at = max(next_at + POLL_S, time.monotonic())  # after a stall (SIGSTOP): on, not a burst
             try:
                 self.view.poll(max(0.0, next_at - time.monotonic()))
                 self._refresh()
@@ -144,15 +148,18 @@ class Dashboard:
     def control(self, op: str, node: str | None) -> dict[str, Any]:
         from qrts_swarm.ops.live.faults import Faults
 
-        if self._faults is None:
-            self._faults = Faults(self.run, self.options)
-        if op == "heal":
-            return {"replies": self._faults.heal()}
-        if op == "spawn":
-            return self._faults.spawn(node)
-        if not node:
+        if op not in ("heal", "spawn") and not node:
             raise OpsError(f"{op}: name the node, e.g. {{\"op\": \"{op}\", \"id\": \"a1\"}}")
-        return getattr(self._faults, op)(node)
+        with self._control_lock:
+            if self._stop.is_set():
+                raise OpsError("the dashboard is stopping")
+            if self._faults is None:
+                self._faults = Faults(self.run, self.options)
+            if op == "heal":
+                return {"replies": self._faults.heal()}
+            if op == "spawn":
+                return self._faults.spawn(node)
+            return getattr(self._faults, op)(node)
 
     def authorised(self, header: str | None) -> bool:
         scheme, _, given = (header or "").partition(" ")
@@ -163,6 +170,8 @@ class Dashboard:
     def app(self):
         """The starlette application (routes in the module docstring)."""
         from starlette.applications import Starlette
+        from starlette.middleware import Middleware
+        from starlette.middleware.trustedhost import TrustedHostMiddleware
         from starlette.requests import Request
         from starlette.responses import JSONResponse, Response, StreamingResponse
         from starlette.routing import Route
@@ -214,12 +223,16 @@ class Dashboard:
             Route("/api/stream", stream),
             Route("/api/control", control, methods=["POST"]),
         ]
-        return Starlette(routes=routes)
+        # the Host header must name this address (or loopback's names when on loopback): a page elsewhere that
+        # rebinds its DNS name to 127.0.0.1 cannot read the stream
+        return Starlette(routes=routes, middleware=[Middleware(TrustedHostMiddleware, allowed_hosts=self.hosts)])
 
     def serve(self, host: str, port: int, on_ready=None) -> None:
         """Poll the bus and serve the page until Ctrl-C (or `stop()`); `on_ready(url)` once it listens."""
         import uvicorn
 
+        self.hosts = ["*"] if host in ("0.0.0.0", "::") else sorted({host, *LOOPBACK_NAMES} if host in LOOPBACK_NAMES
+                                                                    else {host})
         self._poller.start()
         # open event streams never end by themselves: on Ctrl-C or SIGTERM they get a second, then are cut
         server = uvicorn.Server(uvicorn.Config(self.app(), host=host, port=port, log_level="warning", access_log=False,
@@ -236,7 +249,8 @@ class Dashboard:
         while not server.started and not self._stop.is_set():
             time.sleep(0.05)
         if server.started:
-            on_ready(f"http://{host}:{port}/" + (f"?token={self.token}" if self.allow_control else ""))
+            address = f"[{host}]" if ":" in host else host
+            on_ready(f"http://{address}:{port}/" + (f"?token={self.token}" if self.allow_control else ""))
 
     def stop(self) -> None:
         if getattr(self, "_server", None) is not None:
@@ -268,6 +282,11 @@ def beside(out: Path, run_id: str, listen: str, timeout_s: float = 60.0) -> Iter
                 pass
             done.wait(0.1)
         else:
+            return
+        port = int(json.loads((out / "run.json").read_text())["endpoint"].rsplit(":", 1)[1])
+        try:  # run.json comes before the router listens: the dashboard's session needs the router
+            wait_for_listener(port, lambda: not done.is_set(), max(1.0, deadline - time.monotonic()))
+        except RuntimeError:
             return
         (out / "logs").mkdir(parents=True, exist_ok=True)
         with open(out / "logs" / "dashboard.log", "ab") as log_file:
