@@ -51,7 +51,7 @@ from qrts_swarm.engine import rundir
 from qrts_swarm.ops.analysis import executors
 from qrts_swarm.ops.analysis.experiments import JOBS, RunSpec, estimate_wall_s, finished_run, run_resumable
 from qrts_swarm.ops.analysis.study import REPRODUCTION_ARM, SHARING_ANCHOR, Arm, log_invocation, median_iteration, \
-    _ratio, _spread
+    read_invocations, _ratio, _spread
 
 SCALE_SCHEMA = "qrts-swarm/scale/1"
 SITE_SIZE = 8  # robots per arena from 16 on
@@ -155,8 +155,11 @@ def run_scale(out: Path, *, quick: bool = False, jobs: int = JOBS, progress: boo
     results["wall_s"] = round(wall_s, 1)
     results["executor"] = executor.describe() if executor is not None else None
     results["reused_runs"] = reused
-    results["invocations"] = log_invocation(out / "invocations.json", command, wall_s,
-                                             sorted(set(run_results) - set(reused)))
+    if finished_only:  # trains nothing: the grid's own invocations (a running grid logs its own when it ends)
+        results["invocations"] = read_invocations(out / "invocations.json")
+    else:
+        results["invocations"] = log_invocation(out / "invocations.json", command, wall_s,
+                                                 sorted(set(run_results) - set(reused)))
     out.mkdir(parents=True, exist_ok=True)
     from qrts_swarm.ops.analysis import scale_report  # matplotlib: only once every run is in
 

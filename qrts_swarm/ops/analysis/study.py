@@ -133,13 +133,19 @@ def run_study(out: Path, *, quick: bool = False, jobs: int = JOBS, progress: boo
     return results
 
 
-def log_invocation(path: Path, command: str, wall_s: float, ran: list[str]) -> list[dict[str, Any]]:
-    """Append this invocation (its command, wall time and the runs it trained) to <out>/invocations.json, so a
-    study resumed over several invocations keeps every wall time; returns the whole list."""
+def read_invocations(path: Path) -> list[dict[str, Any]]:
+    """<out>/invocations.json's entries ([] if there is none or it is unreadable)."""
     try:
         log = json.loads(path.read_text())
     except (OSError, ValueError):
-        log = []
+        return []
+    return log if isinstance(log, list) else []
+
+
+def log_invocation(path: Path, command: str, wall_s: float, ran: list[str]) -> list[dict[str, Any]]:
+    """Append this invocation (its command, wall time and the runs it trained) to <out>/invocations.json, so a
+    study resumed over several invocations keeps every wall time; returns the whole list."""
+    log = read_invocations(path)
     if ran or not log:  # an invocation that only read finished runs back adds nothing to the wall time
         log.append({"command": command, "wall_s": round(wall_s, 1), "runs": len(ran)})
         rundir.write_json(path, log)
