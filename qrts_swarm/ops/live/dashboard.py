@@ -228,7 +228,7 @@ class Dashboard:
         return Starlette(routes=routes, middleware=[Middleware(TrustedHostMiddleware, allowed_hosts=self.hosts)])
 
     def serve(self, host: str, port: int, on_ready=None) -> None:
-        """Poll the bus and serve the page until Ctrl-C (or `stop()`); `on_ready(url)` once it listens."""
+        """Poll the bus and serve the page until Ctrl-C or SIGTERM; `on_ready(url)` once it listens."""
         import uvicorn
 
         self.hosts = ["*"] if host in ("0.0.0.0", "::") else sorted({host, *LOOPBACK_NAMES} if host in LOOPBACK_NAMES
@@ -237,7 +237,6 @@ class Dashboard:
         # open event streams never end by themselves: on Ctrl-C or SIGTERM they get a second, then are cut
         server = uvicorn.Server(uvicorn.Config(self.app(), host=host, port=port, log_level="warning", access_log=False,
                                                lifespan="off", timeout_graceful_shutdown=1))
-        self._server = server
         if on_ready is not None:
             threading.Thread(target=self._announce, args=(server, host, port, on_ready), daemon=True).start()
         try:
@@ -251,10 +250,6 @@ class Dashboard:
         if server.started:
             address = f"[{host}]" if ":" in host else host
             on_ready(f"http://{address}:{port}/" + (f"?token={self.token}" if self.allow_control else ""))
-
-    def stop(self) -> None:
-        if getattr(self, "_server", None) is not None:
-            self._server.should_exit = True
 
     def close(self) -> None:
         self._stop.set()
