@@ -82,7 +82,7 @@ FULL = ScaleProtocol()
 QUICK = ScaleProtocol(agents=(1, 2, 4, 8), site_size=4, crowd=8, fleet=8, iterations=1000, episodes=3, seeds=(0, 1),
                       fleet_seeds=(0,), evaluation_episodes=1)
 
-# ms a tick of one worker, two workers busy on this 2-core machine (after a 300-tick warm-up; docs/scale.md), for
+# ms a tick of one worker, two workers busy on this 2-core machine (scripts/scale_tick_rates.py, two at once), for
 # --dry-run; other sizes on the line MS_PER_TICK_LINE (intercept, per robot)
 MEASURED_MS_PER_TICK = {("coordinator", 1, 1): 0.19, ("coordinator", 4, 1): 0.26, ("coordinator", 8, 1): 0.33,
                         ("coordinator", 16, 2): 0.57, ("coordinator", 16, 1): 0.66, ("coordinator", 32, 4): 0.94,
