@@ -4,6 +4,7 @@ and a kill, a spawn and a partition are visible within a second."""
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import time
 
@@ -19,16 +20,20 @@ def test_view_frames_follow_a_live_run_through_a_kill_and_a_spawn(tmp_path):
     try:
         live.connect()
         live.wait_tick(50)
-        viewer = subprocess.Popen(cli("view", "--run", str(out), "--frames", str(frames), "--seconds", "11",
+        # recorded until Ctrl-C, not for a fixed time: a loaded machine stretches the script below (CI once ran past 11 s)
+        viewer = subprocess.Popen(cli("view", "--run", str(out), "--frames", str(frames), "--seconds", "300",
                                       "--interval", "0.2"), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-        time.sleep(3.0)
+        deadline = time.monotonic() + 60
+        while not (frames / "frame-0004.png").exists() and viewer.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)  # the viewer is drawing before the first fault
         listed = {m["id"] for m in snapshot(str(out))["members"] if m["role"] == "agent" and m["alive"]}
         subprocess.run(cli("ctl", "--run", str(out), "kill", "a2"), check=True, capture_output=True, timeout=30)
         killed_at = time.time()  # the signal is sent before ctl answers
         time.sleep(1.5)
         subprocess.run(cli("ctl", "--run", str(out), "spawn", "--id", "a5"), check=True, capture_output=True, timeout=30)
         alive_at = None
-        while alive_at is None and viewer.poll() is None:
+        deadline = time.monotonic() + 60
+        while alive_at is None and viewer.poll() is None and time.monotonic() < deadline:
             if any(m["id"] == "a5" and m["alive"] for m in snapshot(str(out), listen_s=0.1)["members"]):
                 alive_at = time.time()  # its token, as a monitor sees it
         time.sleep(1.0)
@@ -38,6 +43,8 @@ def test_view_frames_follow_a_live_run_through_a_kill_and_a_spawn(tmp_path):
         time.sleep(1.5)
         subprocess.run(cli("fault", "--run", str(out), "heal"), check=True, capture_output=True, timeout=30)
         healed_at = time.time()
+        time.sleep(2.0)
+        viewer.send_signal(signal.SIGINT)  # Ctrl-C ends the recording and keeps its frames
         output, _ = viewer.communicate(timeout=60)
         assert viewer.returncode == 0, output.decode()[-2000:]
     finally:

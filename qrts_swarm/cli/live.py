@@ -156,7 +156,7 @@ def monitor(run, as_json, once, interval, session_options) -> None:
               help="Headless: write frame-NNNN.png and frames.json (what each frame shows) into this folder.")
 @click.option("--gif", type=click.Path(dir_okay=False), default=None, help="Headless: write the frames as one GIF.")
 @click.option("--seconds", type=click.FloatRange(0.5, 86400), default=10.0, show_default=True,
-              help="Headless: how long to record.")
+              help="Headless: how long to record (Ctrl-C ends it sooner and keeps the frames).")
 @click.option("--interval", type=click.FloatRange(0.05, 10), default=0.25, show_default=True,
               help="Seconds between frames.")
 @bus_options

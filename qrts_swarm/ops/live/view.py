@@ -144,19 +144,23 @@ class ArenaView:
 def record(run: str | os.PathLike, seconds: float, *, frames_dir: Path | None = None, gif: Path | None = None,
            interval: float = 0.25, options: SessionOptions | None = None) -> list[dict[str, Any]]:
     """Headless: draw the live view every `interval` s for `seconds`, as PNGs in `frames_dir`
-    (frame-NNNN.png and frames.json, what every frame shows) and/or one GIF; returns the frames' states."""
+    (frame-NNNN.png and frames.json, what every frame shows) and/or one GIF; returns the frames' states.
+    Ctrl-C stops it early: the frames so far are still written."""
     view = ArenaView(run, options)
     fig = figures.new_figure()
     states = []
     try:
         start = time.monotonic()
-        while time.monotonic() < start + seconds:
-            view.poll(interval if view.latest is None else 0.0)
-            state = view.draw(fig)
-            states.append(state)
-            if frames_dir is not None:
-                figures.save_png(fig, frames_dir / f"frame-{len(states) - 1:04d}.png", tight_layout=False)
-            time.sleep(max(0.0, start + len(states) * interval - time.monotonic()))  # one frame per interval
+        try:
+            while time.monotonic() < start + seconds:
+                view.poll(interval if view.latest is None else 0.0)
+                state = view.draw(fig)
+                if frames_dir is not None:
+                    figures.save_png(fig, frames_dir / f"frame-{len(states):04d}.png", tight_layout=False)
+                states.append(state)
+                time.sleep(max(0.0, start + len(states) * interval - time.monotonic()))  # one frame per interval
+        except KeyboardInterrupt:  # Ctrl-C ends the recording early and keeps every frame drawn so far
+            pass
         if frames_dir is not None:
             rundir.write_json(frames_dir / "frames.json", states)
         if gif is not None and states:  # every recorded state drawn again, one GIF frame each
