@@ -28,6 +28,7 @@ def sample_fields(kind: str, n: int = 3, k: int = 2) -> dict:
                      distances=np.array([[0.1, np.inf, 0.7, 2.0]] * n), inside=np.arange(n) % 2 == 0,
                      nearby=np.zeros(n, bool), poses=np.arange(3.0 * n).reshape(3, n),
                      in_range=np.eye(n, dtype=bool)),
+        "roster": dict(tick=5, site=1, agents=agents),
         "act": dict(tick=5, agent="a1", action=2),
         "q_rows": dict(tick=5, agent="a1", **rows),
         "qsw_rows": dict(tick=5, members=agents, **rows),
@@ -86,6 +87,16 @@ def test_optional_in_range_may_be_omitted_and_empty_rows_are_valid():
     assert "in_range" not in decode("tick", encode("tick", **fields))
     empty = decode("q_rows", encode("q_rows", tick=0, agent="a0", states=np.zeros(0, int), values=np.zeros((0, 3))))
     assert empty["states"].shape == (0,) and empty["values"].shape == (0, 3)
+
+
+def test_with_sites_in_range_spans_the_whole_swarm_and_without_them_the_ticks_agents():
+    fields = sample_fields("tick")  # 3 agents of this site
+    wide = dict(fields, swarm=["a0", "a1", "a2", "a7", "a9"], in_range=np.ones((3, 5), dtype=bool))
+    assert decode("tick", encode("tick", **wide))["in_range"].shape == (3, 5)
+    with pytest.raises(Rejected, match="bad_shape"):  # no swarm: the columns are the agents
+        encode("tick", **dict(fields, in_range=np.ones((3, 5), dtype=bool)))
+    with pytest.raises(Rejected, match="bad_shape"):
+        encode("tick", **dict(wide, swarm=["a0", "a1", "a2", "a7"]))
 
 
 @settings(max_examples=60, deadline=None)
@@ -243,7 +254,9 @@ def test_keys_layout_parse_and_ids():
                                (keys.qsw_table(run), "qsw_table", None), (keys.ctl(run, "all"), "ctl", "all"),
                                (keys.alive(run, "agent", "a0"), "alive", "a0"), (keys.fault(run), "fault", None),
                                (keys.ctl_reply(run, "r1"), "ctl_reply", "r1"),
-                               (keys.metrics(run, "world", "w"), "metrics", "w")]:
+                               (keys.metrics(run, "world", "w"), "metrics", "w"),
+                               (keys.tick(run, 3), "tick", "3"), (keys.carry(run, 3), "carry", "3"),
+                               (keys.roster(run, 12), "roster", "12")]:
         parsed = keys.parse(key)
         assert (parsed.run_id, parsed.channel, parsed.node_id) == (run, channel, node)
     for bad in ["", "a/b", "a*", "x" * 65, "é", None]:
@@ -251,6 +264,9 @@ def test_keys_layout_parse_and_ids():
             keys.act(run, bad)
     with pytest.raises(keys.BadKey, match="role"):
         keys.alive(run, "wizard", "a0")
+    with pytest.raises(keys.BadKey, match="site"):
+        keys.tick(run, -1)
+    assert keys.world_id(0, 1) == "world" and keys.world_id(2, 3) == "world-2"  # one site keeps the old id
     with pytest.raises(keys.BadKey, match="not a qrts-swarm key"):
         keys.parse("qrts/run-1/alive/wizard/a0")
 

@@ -125,13 +125,14 @@ def test_a_swarm_that_does_not_fit_its_sites_is_one_line_naming_the_fix(fields, 
         Config(**fields).validate()
 
 
-def test_the_bus_refuses_more_than_one_site_in_one_line_and_starts_nothing(tmp_path):
-    done = subprocess.run([sys.executable, "-m", "qrts_swarm", "run", "--sites", "2", "--agents", "4",
+@pytest.mark.parametrize("flags, message", [
+    (["--clock", "realtime"], "--sites 2 with --clock realtime: the bus runs several sites in lockstep only for now; "
+                              "use --clock lockstep, or --engine inprocess")])
+def test_what_the_bus_cannot_run_on_several_sites_yet_is_one_line_and_starts_nothing(tmp_path, flags, message):
+    done = subprocess.run([sys.executable, "-m", "qrts_swarm", "run", "--sites", "2", "--agents", "4", *flags,
                            "--out", str(tmp_path / "r")], capture_output=True, text=True, timeout=60)
     assert done.returncode == 2, done
-    assert done.stderr.strip().splitlines() == [
-        "qrts-swarm: error: --sites 2: the bus runs one site for now (a world server per site is not built yet); "
-        "run several sites in process: --engine inprocess"]
+    assert done.stderr.strip().splitlines() == [f"qrts-swarm: error: {message}"]
     assert not (tmp_path / "r").exists()
 
 

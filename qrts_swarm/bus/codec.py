@@ -68,7 +68,8 @@ class Spec:
     lo/hi: inclusive value range (scalars and array elements). shape: array dims, an int or a symbol
     ("N" agents, "k" rows) that must agree across the message. dtype: array wire dtype.
     allow_inf: +inf accepted in a float array (sensor with no echo). q_bounded: |value| <= the
-    caller's q_bound. unique: no repeated element (ids, state indices). length: symbol bound by an ids list.
+    caller's q_bound. unique: no repeated element (ids, state indices). length: symbol bound by an ids list
+    (absent_length: the symbol it equals when the optional list is left out).
     """
 
     type: str
@@ -81,6 +82,7 @@ class Spec:
     unique: bool = False
     length: str | None = None
     optional: bool = False
+    absent_length: str | None = None  # an optional ids field left out: its length symbol takes this symbol's value
     pattern: re.Pattern[str] | None = None
     max_len: int = 256
 
@@ -111,10 +113,22 @@ SCHEMAS: dict[str, Schema] = {
         "inside": Spec("array", shape=("N",), dtype="|b1"),
         "nearby": Spec("array", shape=("N",), dtype="|b1"),
         "poses": Spec("array", shape=(3, "N"), dtype="<f8"),
-        "in_range": Spec("array", shape=("N", "N"), dtype="|b1", optional=True),
+        # with sites > 1: every site's members of this tick (the peers whose rows count); absent, the members are `agents`
+        "swarm": Spec("ids", length="M", unique=True, optional=True, absent_length="N"),
+        "in_range": Spec("array", shape=("N", "M"), dtype="|b1", optional=True),  # agent i hears swarm member j
         # staleness >= 1: the row messages (`qsw_rows`, or every agent's `q_rows`) of tick - 1 and any late ones,
         # as their senders published them; a receiver decodes each as if it had come on its own key
         "carried": Spec("payloads", optional=True),
+    }),
+    # with sites > 1, each world's members of a tick, to every other world before it puts that tick
+    "roster": Schema({
+        "tick": _TICK,
+        "start": _START,
+        "site": Spec("int", 0, MAX_AGENTS),
+        "agents": Spec("ids", unique=True),
+        # staleness >= 1, p2p and relay: that site's agents' `q_rows` of the tick before, as they published them,
+        # for every site's tick to carry (kept as bytes here: the agents check each as a tick's `carried`)
+        "rows": Spec("payloads", optional=True),
     }),
     "act": Schema({
         "tick": _TICK,
@@ -268,6 +282,8 @@ def _validate(schema: Schema, wire: dict[str, Any], *, key_id: str | None, q_lim
     for name, spec in schema.fields.items():
         if name not in wire:
             if spec.optional:
+                if spec.absent_length is not None and spec.absent_length in sizes:
+                    sizes[spec.length] = sizes[spec.absent_length]
                 continue
             raise Rejected("missing_field", name)
         out[name] = _check_field(name, spec, wire[name], sizes, q_limit)

@@ -2,6 +2,8 @@
 
     keys.tick(run)                 qrts/<run>/tick              world -> all, one per tick
     keys.carry(run)                qrts/<run>/tick/carry        world -> agents: carried rows a tick cannot hold
+    keys.tick(run, site)           qrts/<run>/site/<s>/tick     with sites > 1: site s's world -> all (and its carry)
+    keys.roster(run, site)         qrts/<run>/site/<s>/roster   site s's world -> the other worlds: its members, one per tick
     keys.act(run, agent)           qrts/<run>/act/<agent>       agent -> world
     keys.q_rows(run, agent)        qrts/<run>/q/<agent>         agent -> coordinator/peers, one per learning phase per tick
     keys.qsw(run)                  qrts/<run>/qsw               coordinator -> agents, one per tick
@@ -59,19 +61,50 @@ def everything(run_id: str) -> str:
     return f"{root(run_id)}/**"
 
 
-def tick(run_id: str) -> str:
-    return f"{root(run_id)}/tick"
+def world_id(site: int, sites: int) -> str:
+    """The node id of site `site`'s world: "world" when the run has one site, else "world-<site>"."""
+    return WORLD_ID if sites == 1 else site_world_id(site)
 
 
-def carry(run_id: str) -> str:
+def site_world_id(site: int) -> str:
+    return f"{WORLD_ID}-{site}"
+
+
+def _site_root(run_id: str, site: int | None) -> str:
+    """A run of one site keeps the keys it had before sites; with sites, each world's keys are under site/<s>."""
+    if site is None:
+        return root(run_id)
+    if type(site) is not int or site < 0:
+        raise BadKey(f"invalid site {site!r}: use an integer >= 0")
+    return f"{root(run_id)}/site/{site}"
+
+
+def tick(run_id: str, site: int | None = None) -> str:
+    return f"{_site_root(run_id, site)}/tick"
+
+
+def carry(run_id: str, site: int | None = None) -> str:
     """Row messages the world carries on unchanged, each on its own, when the next tick cannot hold them all."""
-    return f"{root(run_id)}/tick/carry"
+    return f"{_site_root(run_id, site)}/tick/carry"
 
 
-def tick_all(run_id: str) -> str:
+def tick_all(run_id: str, site: int | None = None) -> str:
     """The tick and `carry` in one subscription (`**` matches `tick` itself): one callback thread gets them in the
     world's order, so the rows it puts on `carry` before a tick are in before that tick."""
-    return f"{root(run_id)}/tick/**"
+    return f"{_site_root(run_id, site)}/tick/**"
+
+
+def site_ticks_all(run_id: str) -> str:
+    """Every site's tick (the coordinator's subscription when the run has sites)."""
+    return f"{root(run_id)}/site/*/tick"
+
+
+def roster(run_id: str, site: int) -> str:
+    return f"{_site_root(run_id, site)}/roster"
+
+
+def roster_all(run_id: str) -> str:
+    return f"{root(run_id)}/site/*/roster"
 
 
 def act(run_id: str, agent: str) -> str:
@@ -176,8 +209,9 @@ def fault_reply(run_id: str, request_id: str) -> str:
 
 @dataclass(frozen=True)
 class ParsedKey:
-    """What a concrete key names: the run, the channel (tick, carry, act, q, q_table, q_view, qsw, qsw_table, alive,
-    metrics, ctl, ctl_reply, fault, fault_reply), and the node id / role / request id it carries."""
+    """What a concrete key names: the run, the channel (tick, carry, roster, act, q, q_table, q_view, qsw, qsw_table,
+    alive, metrics, ctl, ctl_reply, fault, fault_reply), and the node id / role / request id (a site's keys: the site
+    number) it carries."""
 
     run_id: str
     channel: str
@@ -190,6 +224,9 @@ _PARSERS: tuple[tuple[re.Pattern[str], str], ...] = tuple(
     for pattern, channel in (
         (r"tick", "tick"),
         (r"tick/carry", "carry"),
+        (r"site/(?P<id>[0-9]{1,9})/tick", "tick"),
+        (r"site/(?P<id>[0-9]{1,9})/tick/carry", "carry"),
+        (r"site/(?P<id>[0-9]{1,9})/roster", "roster"),
         (r"act/(?P<id>[A-Za-z0-9_-]{1,64})", "act"),
         (r"q/(?P<id>[A-Za-z0-9_-]{1,64})", "q"),
         (r"q/(?P<id>[A-Za-z0-9_-]{1,64})/table", "q_table"),

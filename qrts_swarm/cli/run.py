@@ -111,17 +111,21 @@ def _out(out: str | None) -> Path | None:
 @click.option("--out", type=click.Path(file_okay=False), default=None, help="Run directory (world.json/npz, stats).")
 @click.option("--snapshot-every", cls=DefaultFrom, default_from=SNAPSHOT_EVERY, type=click.IntRange(0),
               help="Ticks between world snapshots in <out>/world/ (0: none); a restarted world resumes from one.")
+@click.option("--site", type=click.IntRange(0), default=0, show_default=True,
+              help="With --sites K > 1: the site (0 to K-1) this world simulates; start one world per site.")
 @bus_options
-def world(config_file, run_id, deadline, out, snapshot_every, session_options, **flags) -> None:
-    """The world server: robots, observations, actions, rewards (one process)."""
+def world(config_file, run_id, deadline, out, snapshot_every, site, session_options, **flags) -> None:
+    """The world server: robots, observations, actions, rewards (one process per site)."""
     from qrts_swarm.nodes import world as node
     from qrts_swarm.nodes.run_config import bus_refusal
 
     cfg = load_config(config_file, flags)
     if refusal := bus_refusal(cfg):
         fail(refusal)
+    if site >= cfg.sites:
+        fail(f"--site {site}: this run has {cfg.sites} site(s), numbered 0 to {cfg.sites - 1}")
     _serve(node.serve, cfg, checked_id(run_id, "run id"), session_options, _out(out),
-           deadline_s=deadline, snapshot_every=snapshot_every)
+           deadline_s=deadline, snapshot_every=snapshot_every, site=site)
 
 
 @click.command()

@@ -29,7 +29,7 @@ from qrts_swarm.core.learner import Learners
 from qrts_swarm.core.qrts import swarm_aggregate
 from qrts_swarm.engine import rundir
 from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S, Lockstep, WorldStarts
-from qrts_swarm.nodes.run_config import agent_index, fetch_config, run_q_bound
+from qrts_swarm.nodes.run_config import agent_index, agent_site, fetch_config, run_q_bound
 from qrts_swarm.nodes.runtime import CHECKPOINT_EVERY, NodeRuntime, table_digest
 from qrts_swarm.nodes.sharing import NO_ROWS, create_share, subscribe_ticks_and_rows
 
@@ -58,6 +58,7 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
         if cfg is None:  # stopped while waiting
             return 0
         bus.q_bound = run_q_bound(cfg)
+        world_starts.world = keys.world_id(agent_site(agent_id, cfg.sites), cfg.sites)  # its own site's world
         box = Inbox()
         subscribe_ticks_and_rows(cfg, bus, box)
         if cfg.aggregation == "coordinator":

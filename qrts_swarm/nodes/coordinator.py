@@ -43,7 +43,8 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
     ticks = resyncs = 0
     try:
         box = Inbox()
-        bus.subscribe(keys.tick(run_id), "tick", box)
+        # with sites, every site's tick (the first of each tick number lists the whole swarm; the others are skipped)
+        bus.subscribe(keys.tick(run_id) if cfg.sites == 1 else keys.site_ticks_all(run_id), "tick", box)
         bus.subscribe(keys.q_rows_all(run_id), "q_rows", box)
         _serve_tables(bus, swarm, folded)
         world_starts = WorldStarts(bus)  # a restarted world replays ticks from its snapshot: count them again
@@ -119,8 +120,8 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             if message is None:
                 continue
             t = message["tick"]
-            listed[t] = message["agents"]
-            hear(t, message["agents"])
+            listed[t] = message.get("swarm", message["agents"])
+            hear(t, listed[t])
             listed.pop(t - delay - 1, None)
             heard.pop(t - delay - 1, None)  # a pure function's memo: a later row of that tick is asked singly
             sent = t - delay
@@ -138,7 +139,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             if checkpoint_every and ticks % checkpoint_every == 0:
                 save("periodic")
             if node.metrics_due():  # a digest and a row count are not worth taking every tick
-                node.publish_metrics(t + 1, members=len(message["agents"]), rows=int(changed.size), view_tick=t,
+                node.publish_metrics(t + 1, members=len(listed[t]), rows=int(changed.size), view_tick=t,
                                      view_crc=table_digest(swarm.view),
                                      rows_filled=int((swarm.view != 0).any(axis=1).sum()))
         save("exit")
@@ -192,9 +193,9 @@ def _start_tick(bus: Bus, swarm: MemberTables, lockstep: Lockstep, message: dict
     """Tick t begins: every listed agent is a member, the rows kept for tick `sent` (t - delay) are in (ticking
     their senders off `waiting`); a member this process holds no table of (every member, on the first tick:
     `restored` is given then) is adopted whole."""
-    t = message["tick"]
-    newcomers = [a for a in message["agents"] if restored is not None or a not in swarm.index]
-    for agent in message["agents"]:
+    t, members = message["tick"], message.get("swarm", message["agents"])
+    newcomers = [a for a in members if restored is not None or a not in swarm.index]
+    for agent in members:
         swarm.add(agent)
     lockstep.apply_kept(sent, apply, waiting)
     if t > 0 and newcomers:  # after the kept rows: a member's own table is newer than any row of it

@@ -1,4 +1,4 @@
-"""`qrts-swarm run --engine bus`: a router, the world, the coordinator and N agent processes on loopback.
+"""`qrts-swarm run --engine bus`: a router, the world (one per site), the coordinator and N agent processes on loopback.
 
     summary = run_bus(cfg, Path("runs/latest"))
 
@@ -29,7 +29,7 @@ from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S
 from qrts_swarm.nodes.run_config import bus_refusal, run_q_bound
 from qrts_swarm.nodes.run_summary import collect_tables, write_run
 from qrts_swarm.nodes.runtime import CHECKPOINT_EVERY
-from qrts_swarm.nodes.supervisor import Supervisor
+from qrts_swarm.nodes.supervisor import Supervisor, role_of
 
 # a previous run's folders and files in --out: its checkpoints must not be resumed
 STALE_FOLDERS = ("agents", "nodes", "logs", "world")
@@ -44,7 +44,7 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
         raise RuntimeError(refusal)
     run_id = run_id or new_run_id()
     out.mkdir(parents=True, exist_ok=True)
-    for folder in STALE_FOLDERS:
+    for folder in (*STALE_FOLDERS, *(p.name for p in out.glob("site-*"))):  # site-<s>: a site's world's record
         shutil.rmtree(out / folder, ignore_errors=True)
     for name in STALE_FILES:
         (out / name).unlink(missing_ok=True)
@@ -60,7 +60,7 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
     commands: dict[str, Callable[[str], list[str]]] = {
         "agent": lambda agent: ["agent", *common, "--id", agent, "--checkpoint-every", str(checkpoint_every)],
         "coordinator": lambda _: ["coordinator", *common, "--checkpoint-every", str(checkpoint_every)],
-        "world": lambda _: ["world", *common],
+        "world": lambda name: ["world", *common, *(["--site", name.rpartition("-")[2]] if cfg.sites > 1 else [])],
         "router": lambda _: ["router", "--listen", endpoint]}
     supervisor = Supervisor(children, commands)
     start = time.perf_counter()
@@ -71,20 +71,23 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
             supervisor.start("coordinator")
         for agent in (f"a{i}" for i in range(cfg.agents)):
             supervisor.start(agent)
-        supervisor.start("world")
+        worlds = [keys.world_id(site, cfg.sites) for site in range(cfg.sites)]  # one world server per site
+        for world in worlds:
+            supervisor.start(world)
         bus = Bus.open(SessionOptions(mode="client", connect=[endpoint]), run_id, "launcher", keys.LAUNCHER_ID,
                        q_bound=run_q_bound(cfg), token=False)
         world_metrics = Inbox()
-        bus.subscribe(keys.metrics(run_id, "world", keys.WORLD_ID), "metrics", world_metrics)
+        for world in worlds:
+            bus.subscribe(keys.metrics(run_id, "world", world), "metrics", world_metrics)
         control = ControlServer(bus, supervisor)
         bus.declare_token()
         _follow(cfg, children, control, world_metrics, progress, interrupted)
         if interrupted["flag"] or supervisor.failure is not None:
-            children.stop(["world"])  # the world writes its record on SIGTERM
+            children.stop(worlds)  # a world writes its record on SIGTERM
         tables = collect_tables(bus, cfg)
         # The launcher's own rejections (on the world's metrics key) belong in summary.json's "bus" too.
         rundir.write_json(out / "nodes" / "launcher-launcher.json", {"stats": bus.stats(), "pid": os.getpid()})
-        children.stop([n for n in children.procs if n not in ("router", "world")])
+        children.stop([n for n in children.procs if n != "router" and n not in worlds])
         bus.close()
         bus = None
         children.stop(["router"])
@@ -116,6 +119,6 @@ def _follow(cfg: Config, children: Children, control: ControlServer, world_metri
             if item is not None and report is not None and item[1].get("mcr") is not None:
                 last_mcr = item[1]["mcr"]
                 report(item[1]["tick"], last_mcr)
-        world = children.procs.get("world")
-        if report is not None and last_mcr is not None and world is not None and world.poll() == 0:
+        worlds = [proc for name, proc in children.procs.items() if role_of(name) == "world"]
+        if report is not None and last_mcr is not None and worlds and all(proc.poll() == 0 for proc in worlds):
             report(cfg.episodes * cfg.iterations, last_mcr)  # metrics come once a second: show the end

@@ -37,19 +37,23 @@ Apply = Callable[[Message, bool], bool]
 
 
 def sender(message: Message) -> str:
-    """Who sent a message the barrier waits for: an agent's `act` or `q_rows` name it; `qsw_rows` is the coordinator's."""
+    """Who sent a message the barrier waits for: an agent's `act` or `q_rows` name it; `qsw_rows` is the coordinator's;
+    a `roster`, its site's world."""
+    if message["kind"] == "roster":
+        return keys.site_world_id(message["site"])
     return message.get("agent", keys.COORDINATOR_ID)
 
 
 class WorldStarts:
     """A Membership callback counting world (re)starts: a restarted world replays ticks from its snapshot,
-    so a node resets its tick order (and its bus's tick window) when `count` moves."""
+    so a node resets its tick order (and its bus's tick window) when `count` moves. `world`: count only that
+    world's (an agent's own site's), else any."""
 
-    def __init__(self, bus: Bus):
-        self.bus, self.count = bus, 0
+    def __init__(self, bus: Bus, world: str | None = None):
+        self.bus, self.count, self.world = bus, 0, world
 
     def __call__(self, event: str, member) -> None:
-        if event == "joined" and member.role == "world":
+        if event == "joined" and member.role == "world" and self.world in (None, member.node_id):
             self.bus.tick_guard.current = None  # the window restarts from the world's first tick
             self.count += 1
 
@@ -97,7 +101,7 @@ class Lockstep:
             return None
         if (self.current >= 0 and message["tick"] > self.current + 1) or self._after_restart:
             # ticks never seen (a partition), or a restarted world: their senders' tables are re-fetched
-            self.unheard |= set(message["agents"]) | {keys.COORDINATOR_ID}
+            self.unheard |= set(message.get("swarm", message["agents"])) | {keys.COORDINATOR_ID}
             self._after_restart = False
         self.current = message["tick"]
         return message

@@ -16,10 +16,11 @@ CONFIG_REQUEST = "config"  # request id of the world's `reply` on keys.config(ru
 
 
 def bus_refusal(cfg: Config) -> str | None:
-    """Why the bus cannot run cfg (one line), or None: its world server simulates one site for now."""
-    if cfg.sites > 1:
-        return (f"--sites {cfg.sites}: the bus runs one site for now (a world server per site is not built yet); "
-                "run several sites in process: --engine inprocess")
+    """Why the bus cannot run cfg (one line), or None. Sites on the bus (a world server each) run in lockstep; the
+    realtime clock across sites is not built yet."""
+    if cfg.sites > 1 and cfg.clock != "lockstep":
+        return (f"--sites {cfg.sites} with --clock {cfg.clock}: the bus runs several sites in lockstep only for now; "
+                "use --clock lockstep, or --engine inprocess")
     return None
 
 
@@ -32,6 +33,11 @@ def agent_index(agent_id: str) -> int:
     if agent_id[:1] == "a" and agent_id[1:].isdigit():
         return int(agent_id[1:])
     return 1_000_000 + zlib.crc32(agent_id.encode()) % 1_000_000
+
+
+def agent_site(agent_id: str, sites: int) -> int:
+    """The site (arena) of an agent: its index modulo the sites, as core/sites.site_of deals robots."""
+    return agent_index(agent_id) % sites
 
 
 def config_as_data(cfg: Config) -> dict[str, Any]:

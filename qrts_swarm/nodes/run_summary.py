@@ -18,8 +18,8 @@ from qrts_swarm.engine import rundir
 from qrts_swarm.engine.run import summarize, write_results
 from qrts_swarm.engine.train import TrainResult
 from qrts_swarm.nodes.agent import checkpoint_path
-from qrts_swarm.nodes.run_config import agent_index
-from qrts_swarm.nodes.world_record import load_record
+from qrts_swarm.nodes.run_config import agent_index, agent_site
+from qrts_swarm.nodes.world_record import load_site_records
 
 
 def collect_tables(bus: Bus, cfg: Config) -> dict[str, Any]:
@@ -36,9 +36,9 @@ def write_run(cfg: Config, out: Path, run_id: str, endpoint: str, tables: dict[s
            interrupted: bool, faults: list[dict[str, Any]] | None = None,
            supervision: dict[str, Any] | None = None) -> dict:
     """summary.json and the run directory of a bus run, from the world's record of the whole run (world.json, else
-    the durable record of its snapshots: nodes/world_record.load_record); `supervision`'s keys (the launcher's
+    the durable record of its snapshots: nodes/world_record.load_record; with sites, every site's, joined); `supervision`'s keys (the launcher's
     crashes, restarts, status, failure) go into the summary as given, its "status" over the computed one."""
-    record = load_record(out, run_id)
+    record = load_site_records(out, run_id, cfg.sites)
     meta, arrays = record if record is not None else ({"ticks": 0, "robot_ids": [], "members": [], "record": None}, {})
     ids = sorted(set(meta["robot_ids"]) | set(tables["agents"]), key=agent_index)
     q_local, table_source = [], {}
@@ -67,7 +67,8 @@ def write_run(cfg: Config, out: Path, run_id: str, endpoint: str, tables: dict[s
     result = TrainResult(config=cfg, q_local=q_local, q_swarm=q_swarm, rewards=rewards, inside=inside,
                          avoiding=avoiding, violations=meta.get("violations", {}),
                          certificate=meta.get("certificate", {}), wall_s=meta.get("wall_s", wall_s), ticks=ticks,
-                         pose_samples=pose_samples, pose_every=pose_every)
+                         pose_samples=pose_samples, pose_every=pose_every,
+                         site=np.array([agent_site(a, cfg.sites) for a in ids], dtype=np.int64) if cfg.sites > 1 else None)
     summary = summarize(result, run_id=run_id, engine="bus", members=meta["members"], bus=_bus_stats(out),
                         faults=faults, interrupted=interrupted)
     summary.update(record=meta["record"], launcher_wall_s=round(wall_s, 3), endpoint=endpoint, agent_ids=ids, table_source=table_source,

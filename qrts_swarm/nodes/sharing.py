@@ -35,7 +35,7 @@ from qrts_swarm.core.links import COORDINATOR, LinkModel
 from qrts_swarm.core.qrts import MemberTables
 from qrts_swarm.core.state import N_STATES
 from qrts_swarm.nodes.lockstep import KEEP_AHEAD, Lockstep
-from qrts_swarm.nodes.run_config import agent_index, from_member
+from qrts_swarm.nodes.run_config import agent_index, agent_site, from_member
 
 RESYNC_EVERY_S = 1.0  # how often the rows of missed row messages are re-fetched by query
 STALE_GRACE_S = 0.1  # staleness K > 0: how long a row may be late after its K ticks before it is skipped
@@ -169,9 +169,9 @@ class PeerShare(_Share):
             self.world_restarts = lockstep.restarts   # at a tick number are of the world before
             self.at_tick.clear()
         t = message["tick"]
-        peers = _TickPeers(message["agents"], None)
-        if "in_range" in message:
-            peers.row = message["in_range"][peers.position[self.agent_id]]
+        peers = _TickPeers(message.get("swarm", message["agents"]), None)  # sites: every site's members
+        if "in_range" in message:  # its rows are the tick's agents, its columns the members
+            peers.row = message["in_range"][message["agents"].index(self.agent_id)]
         self.at_tick[t], self.listed = peers, peers.position
         for old in [u for u in self.at_tick if u < t - self.lag - KEEP_AHEAD]:
             del self.at_tick[old]
@@ -306,14 +306,16 @@ def carries_rows(cfg: Config) -> bool:
 
 
 def subscribe_ticks_and_rows(cfg: Config, bus: Bus, box: Inbox) -> None:
-    """The ticks and the row messages an agent listens to, into its inbox (independent: the ticks alone). Carried by
-    the world: the ticks and the rows it puts on `carry` before one, in one subscription, so in the world's order."""
+    """The ticks (of the agent's own site) and the row messages an agent listens to, into its inbox (independent: the
+    ticks alone). Carried by the world: the ticks and the rows it puts on `carry` before one, in one subscription, so
+    in the world's order."""
     mode = cfg.aggregation
+    site = agent_site(bus.node_id, cfg.sites) if cfg.sites > 1 else None  # its own site's world's ticks
     if carries_rows(cfg):
         carried = "qsw_rows" if mode == "coordinator" else "q_rows"
-        bus.subscribe(keys.tick_all(bus.run_id), {"tick": "tick", "carry": carried}, box)
+        bus.subscribe(keys.tick_all(bus.run_id, site), {"tick": "tick", "carry": carried}, box)
         return
-    bus.subscribe(keys.tick(bus.run_id), "tick", box)
+    bus.subscribe(keys.tick(bus.run_id, site), "tick", box)
     if mode == "coordinator":
         bus.subscribe(keys.qsw(bus.run_id), "qsw_rows", box)
     elif mode in ("p2p", "relay"):

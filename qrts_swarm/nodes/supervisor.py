@@ -39,8 +39,10 @@ CAUSE_CHARS = 300
 
 
 def role_of(name: str) -> str:
-    """A child's role from its name: router, world, coordinator, else an agent id."""
-    return name if name in ("router", "world", "coordinator") else "agent"
+    """A child's role from its name: router, world (a site's: world-<s>), coordinator, else an agent id."""
+    if name == "world" or name.startswith("world-"):
+        return "world"
+    return name if name in ("router", "coordinator") else "agent"
 
 
 def crash_cause(log_file: Path, returncode: int) -> str:
@@ -97,9 +99,8 @@ class Supervisor:
                                    f"{crash_cause(self._log(name), proc.returncode)}; see {self._log(name)}")
 
     def done(self) -> bool:
-        """The world ended the run itself (exit code 0), or none was started."""
-        proc = self.children.procs.get("world")
-        return proc is None or proc.poll() == 0
+        """Every world ended the run itself (exit code 0), or none was started."""
+        return all(proc.poll() == 0 for name, proc in self.children.procs.items() if role_of(name) == "world")
 
     def watch(self, tick: int) -> None:
         """Classify every new exit (restart a crash, or fail), and check that a world and an agent remain and

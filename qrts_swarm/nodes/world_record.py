@@ -53,6 +53,12 @@ def snapshot_dir(out: Path) -> Path:
     return out / "world"
 
 
+def site_out(out: Path | None, site: int, sites: int) -> Path | None:
+    """Where site `site`'s world keeps its record and snapshots: the run directory itself when the run has one
+    site (as before sites), else <out>/site-<site>/."""
+    return out if out is None or sites == 1 else out / f"site-{site}"
+
+
 def count_start(out: Path | None, run_id: str) -> int:
     """This world's start number in the run (0: the first), counted in <out>/world/starts.json before the world
     ticks: a restarted world counts its ticks from its snapshot again, so (start, tick) orders the whole run
@@ -284,6 +290,46 @@ def load_record(out: Path, run_id: str) -> tuple[dict, dict[str, np.ndarray]] | 
     record.finish(state["tick"])
     meta, arrays = record.files(state["tick"], state["violations"].to_dict(), {}, None)
     return {**meta, "record": "snapshot"}, arrays
+
+
+def load_site_records(out: Path, run_id: str, sites: int) -> tuple[dict, dict[str, np.ndarray]] | None:
+    """Every site's record (load_record of <out>/site-<s>/) as one over all robots, site after site: the ticks of
+    the longest, a shorter one's rows blank (absent); counters summed; "record" is "world" if every site's is."""
+    if sites == 1:
+        return load_record(out, run_id)
+    parts = [part for s in range(sites) if (part := load_record(site_out(out, s, sites), run_id)) is not None]
+    if not parts:
+        return None
+    ticks = max(meta["ticks"] for meta, _ in parts)
+    samples = max((arrays["poses"].shape[0] for _, arrays in parts if "poses" in arrays), default=0)
+    joined: dict[str, list[np.ndarray]] = {name: [] for name in RECORD_ARRAYS}
+    for meta, arrays in parts:
+        width = len(meta["robot_ids"])
+        for name in RECORD_ARRAYS:
+            rows = samples if name == "poses" else ticks
+            array = _blank(name, rows, width)
+            if name in arrays:
+                array[:len(arrays[name])] = arrays[name][:rows]
+            joined[name].append(array)
+    meta = {"ticks": ticks, "robot_ids": [a for m, _ in parts for a in m["robot_ids"]],
+            "members": [member for m, _ in parts for member in m["members"]],
+            "record": "world" if all(m["record"] == "world" for m, _ in parts) else "snapshot",
+            **{name: _summed([m.get(name, {}) for m, _ in parts]) for name in ("violations", "certificate")},
+            **{name: sum(m.get(name, 0) for m, _ in parts) for name in ("late_ticks", "late_acts", "deadline_misses")}}
+    walls = [m["wall_s"] for m, _ in parts if "wall_s" in m]
+    if walls:
+        meta["wall_s"] = max(walls)
+    arrays = {name: np.concatenate(joined[name], axis=-1) for name in RECORD_ARRAYS}
+    return meta, {**arrays, "pose_every": np.int64(POSE_EVERY)}
+
+
+def _summed(counts: list[dict]) -> dict:
+    """Counter dicts (violations, certificate outcomes) added key by key."""
+    total: dict = {}
+    for count in counts:
+        for key, value in count.items():
+            total[key] = total.get(key, 0) + value
+    return total
 
 
 def _load_final(out: Path) -> tuple[dict, dict[str, np.ndarray]] | None:
