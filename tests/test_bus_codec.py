@@ -255,8 +255,8 @@ def test_keys_layout_parse_and_ids():
                                (keys.alive(run, "agent", "a0"), "alive", "a0"), (keys.fault(run), "fault", None),
                                (keys.ctl_reply(run, "r1"), "ctl_reply", "r1"),
                                (keys.metrics(run, "world", "w"), "metrics", "w"),
-                               (keys.tick(run, 3), "tick", "3"), (keys.carry(run, 3), "carry", "3"),
-                               (keys.roster(run, 12), "roster", "12")]:
+                               (keys.tick(run, 3), "tick", "world-3"), (keys.carry(run, 3), "carry", "world-3"),
+                               (keys.roster(run, 12), "roster", "world-12")]:
         parsed = keys.parse(key)
         assert (parsed.run_id, parsed.channel, parsed.node_id) == (run, channel, node)
     for bad in ["", "a/b", "a*", "x" * 65, "é", None]:

@@ -121,6 +121,31 @@ def test_the_page_follows_a_live_run_through_a_kill_and_a_spawn(tmp_path, browse
         live.close()
 
 
+def test_a_run_on_two_sites_is_drawn_as_two_arenas_each_with_its_robots(tmp_path, browser):
+    out = tmp_path / "run"
+    live = LiveRun(out, "--agents", "4", "--sites", "2", "--episodes", "1", "--iterations", "40000")
+    board = None
+    try:
+        live.connect()
+        board, url = start_dashboard(out)
+        browser.get(url)
+        robots = lambda: dict(browser.execute_script(ROBOTS_JS))  # noqa: E731
+        assert until(lambda: set(robots()) == {"a0", "a1", "a2", "a3"}, 60), browser.page_source[-2000:]
+        assert browser.find_element("id", "arena").get_attribute("data-sites") == "2"
+        with urllib.request.urlopen(url + "api/frame", timeout=30) as response:
+            frame = json.loads(response.read())
+        assert {r["id"]: r["site"] for r in frame["robots"]} == {"a0": 0, "a1": 1, "a2": 0, "a3": 1}
+        assert [s["site"] for s in frame["sites"]] == [0, 1]
+        members = browser.execute_script("return [...document.querySelectorAll('#members tbody tr')].map(r => r.dataset.id)")
+        assert {"world-0", "world-1"} <= set(members)
+        assert not [e for e in browser.get_log("browser") if e["source"] == "javascript"]  # no script error on the page
+    finally:
+        if board is not None:
+            board.terminate()
+            board.wait(timeout=10)
+        live.close()
+
+
 def test_without_allow_control_the_page_has_no_control(tmp_path):
     out = tmp_path / "run"
     live = LiveRun(out, "--agents", "2", "--episodes", "1", "--iterations", "20000")

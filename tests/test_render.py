@@ -84,6 +84,16 @@ def test_render_errors_are_one_line(run_dir, tmp_path):
     assert result.exit_code == 2 and ".png" in result.output
 
 
+def test_a_bus_runs_robot_columns_are_drawn_in_their_agents_sites(tmp_path):
+    from qrts_swarm.ops.analysis.figures import RunData
+
+    run = tmp_path / "sites"
+    run_inprocess(Config(agents=4, sites=2, iterations=50, episodes=1, seed=3), run, progress=False)
+    assert RunData(run).column_sites(4).tolist() == [0, 1, 0, 1]  # robot i in site i mod 2
+    rundir.write_json(run / "summary.json", {"agent_ids": ["a0", "a1", "a2", "a3", "a5"]})  # a5 spawned later
+    assert RunData(run).column_sites(5).tolist() == [0, 1, 0, 1, 1]  # column 4 is a5, of site 1
+
+
 def test_a_run_on_sites_is_drawn_one_arena_per_site(tmp_path):
     run = tmp_path / "sites"
     run_inprocess(Config(agents=8, sites=4, iterations=200, episodes=1, seed=3), run, progress=False)

@@ -210,8 +210,8 @@ def fault_reply(run_id: str, request_id: str) -> str:
 @dataclass(frozen=True)
 class ParsedKey:
     """What a concrete key names: the run, the channel (tick, carry, roster, act, q, q_table, q_view, qsw, qsw_table,
-    alive, metrics, ctl, ctl_reply, fault, fault_reply), and the node id / role / request id (a site's keys: the site
-    number) it carries."""
+    alive, metrics, ctl, ctl_reply, fault, fault_reply), and the node id / role / request id it carries (a site's
+    keys: its world's id, world-<s>, so a fault on that node reaches its ticks and rosters)."""
 
     run_id: str
     channel: str
@@ -224,9 +224,9 @@ _PARSERS: tuple[tuple[re.Pattern[str], str], ...] = tuple(
     for pattern, channel in (
         (r"tick", "tick"),
         (r"tick/carry", "carry"),
-        (r"site/(?P<id>[0-9]{1,9})/tick", "tick"),
-        (r"site/(?P<id>[0-9]{1,9})/tick/carry", "carry"),
-        (r"site/(?P<id>[0-9]{1,9})/roster", "roster"),
+        (r"site/(?P<site>[0-9]{1,9})/tick", "tick"),
+        (r"site/(?P<site>[0-9]{1,9})/tick/carry", "carry"),
+        (r"site/(?P<site>[0-9]{1,9})/roster", "roster"),
         (r"act/(?P<id>[A-Za-z0-9_-]{1,64})", "act"),
         (r"q/(?P<id>[A-Za-z0-9_-]{1,64})", "q"),
         (r"q/(?P<id>[A-Za-z0-9_-]{1,64})/table", "q_table"),
@@ -254,5 +254,6 @@ def parse(key: str) -> ParsedKey:
             role = groups.get("role")
             if role is not None and role not in ROLES:
                 break
-            return ParsedKey(groups["run"], channel, groups.get("id"), role)
+            node_id = site_world_id(int(groups["site"])) if groups.get("site") else groups.get("id")
+            return ParsedKey(groups["run"], channel, node_id, role)
     raise BadKey(f"not a qrts-swarm key: {key!r}; keys look like {PREFIX}/<run_id>/tick (see docs/bus.md)")

@@ -92,12 +92,14 @@ def ctl_list(run, as_json, session_options) -> None:
 @click.option("--id", "node_id", default=None, help="Agent id (default: the first free a<k>); a known id resumes its checkpoint.")
 @click.option("--role", type=click.Choice(["agent", "world", "coordinator"]), default="agent", show_default=True,
               help="world / coordinator: start it again after a kill (it resumes).")
-def ctl_spawn(run, node_id, role, session_options) -> None:
+@click.option("--site", type=click.IntRange(0), default=None,
+              help="A run with sites: the agent's site (a fresh id of it), or which site's world to start.")
+def ctl_spawn(run, node_id, role, site, session_options) -> None:
     """Start a new node process (launched and supervised by the run's launcher)."""
     if node_id is not None:
         checked_id(node_id, "agent id")
     with _control(run, session_options) as control:
-        result = _ops_call(lambda: control.spawn(node_id, role))
+        result = _ops_call(lambda: control.spawn(node_id, role, site))
     click.echo(f"spawned {result['role']} {result['id']} (pid {result['pid']})")
 
 
@@ -258,12 +260,17 @@ _link_command("delay", "Delay the messages on a link, of a node or everywhere (-
 
 @fault.command()
 @_sub_run_option
+@click.option("--sites", "by_site", is_flag=True,
+              help="The groups name sites (e.g. `--sites 0 1,2`): each site's world and agents.")
 @click.argument("groups", nargs=-1, required=True)
-def partition(run, groups, session_options) -> None:
+def partition(run, by_site, groups, session_options) -> None:
     """Split the members into groups (e.g. `a0,a1 a2,a3`); nodes in no group stay linked to all."""
     parsed = [[member for member in group.split(",") if member] for group in groups]
+    if by_site and not all(member.isdigit() for group in parsed for member in group):
+        fail(f"partition --sites {' '.join(groups)}: give site numbers, e.g. --sites 0 1,2")
     with _faults(run, session_options) as faults:
-        replies = _ops_call(lambda: faults.partition(parsed))
+        replies = _ops_call(lambda: faults.partition_sites([[int(m) for m in g] for g in parsed]) if by_site
+                            else faults.partition(parsed))
     _print_fault_replies("partition", replies)
 
 

@@ -17,9 +17,14 @@ import numpy as np
 from qrts_swarm.core.certificates import CertificateStats
 from qrts_swarm.core.config import Config
 from qrts_swarm.core.dynamics import Violations
-from qrts_swarm.core.streams import world_rng
+from qrts_swarm.core.streams import agent_index, world_rng
 from qrts_swarm.core.tracks import Track, get_track
 from qrts_swarm.core.world import Observation, World
+
+
+def agent_site(agent_id: str, sites: int) -> int:
+    """The site (arena) of an agent id: its index modulo the sites, as site_of deals robots."""
+    return agent_index(agent_id) % sites
 
 
 def site_of(n_robots: int, sites: int) -> np.ndarray:

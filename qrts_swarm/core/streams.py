@@ -3,6 +3,8 @@ draws exactly the numbers the in-process engine draws for the same robot or agen
 
 from __future__ import annotations
 
+import zlib
+
 import numpy as np
 
 WORLD = 0  # the world's stream: initial poses, sensor noise and dropout
@@ -17,3 +19,10 @@ def world_rng(seed: int, site: int = 0) -> np.random.Generator:
 def agent_rng(seed: int, index: int) -> np.random.Generator:
     """The stream of agent `index` (agent id "a<index>"), the same in every engine."""
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, AGENT, index])))
+
+
+def agent_index(agent_id: str) -> int:
+    """The agent's random-stream index: "a5" -> 5 (as in the in-process engine); other ids hash above 10**6."""
+    if agent_id[:1] == "a" and agent_id[1:].isdigit():
+        return int(agent_id[1:])
+    return 1_000_000 + zlib.crc32(agent_id.encode()) % 1_000_000

@@ -27,9 +27,11 @@ from qrts_swarm.bus import Bus, Inbox, Membership, SessionOptions, keys
 from qrts_swarm.core.config import Config
 from qrts_swarm.core.learner import Learners
 from qrts_swarm.core.qrts import swarm_aggregate
+from qrts_swarm.core.streams import agent_index
+from qrts_swarm.core.sites import agent_site
 from qrts_swarm.engine import rundir
 from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S, Lockstep, WorldStarts
-from qrts_swarm.nodes.run_config import agent_index, agent_site, fetch_config, run_q_bound
+from qrts_swarm.nodes.run_config import fetch_config, run_q_bound
 from qrts_swarm.nodes.runtime import CHECKPOINT_EVERY, NodeRuntime, table_digest
 from qrts_swarm.nodes.sharing import NO_ROWS, create_share, subscribe_ticks_and_rows
 
@@ -59,6 +61,7 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
             return 0
         bus.q_bound = run_q_bound(cfg)
         world_starts.world = keys.world_id(agent_site(agent_id, cfg.sites), cfg.sites)  # its own site's world
+        node.site = agent_site(agent_id, cfg.sites) if cfg.sites > 1 else None
         box = Inbox()
         subscribe_ticks_and_rows(cfg, bus, box)
         if cfg.aggregation == "coordinator":

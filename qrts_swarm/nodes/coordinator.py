@@ -25,9 +25,10 @@ from qrts_swarm.core.config import Config
 from qrts_swarm.core.links import COORDINATOR, LinkModel
 from qrts_swarm.core.qrts import MemberTables
 from qrts_swarm.core.state import N_STATES
+from qrts_swarm.core.streams import agent_index
 from qrts_swarm.engine import rundir
 from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S, Lockstep, WorldStarts
-from qrts_swarm.nodes.run_config import agent_index, from_member, run_q_bound
+from qrts_swarm.nodes.run_config import from_member, run_q_bound
 from qrts_swarm.nodes.runtime import CHECKPOINT_EVERY, NodeRuntime, table_digest
 from qrts_swarm.nodes.sharing import RESYNC_EVERY_S, STALE_GRACE_S
 

@@ -12,8 +12,9 @@ import socket
 import time
 from typing import Any
 
+from qrts_swarm.core.streams import agent_index
+from qrts_swarm.core.sites import agent_site
 from qrts_swarm.bus import Bus, Inbox, Membership, keys
-from qrts_swarm.nodes.run_config import agent_index
 from qrts_swarm.nodes.supervisor import Supervisor, role_of
 
 CTL_OPS = ("list", "spawn", "kill", "stop", "cont")
@@ -28,8 +29,8 @@ class ControlServer:
     when it runs on this host.
     """
 
-    def __init__(self, bus: Bus, supervisor: Supervisor):
-        self.bus, self.supervisor = bus, supervisor
+    def __init__(self, bus: Bus, supervisor: Supervisor, sites: int = 1):
+        self.bus, self.supervisor, self.sites = bus, supervisor, sites
         self.children, self.commands = supervisor.children, supervisor.commands
         self.requests, self.fault_requests, self.metrics = Inbox(), Inbox(), Inbox()
         bus.subscribe(keys.ctl(bus.run_id, keys.LAUNCHER_ID), "ctl", self.requests)
@@ -89,10 +90,12 @@ class ControlServer:
         if op == "list":
             return {"members": self.members(), "tick": self.tick}
         if op == "spawn":
-            role = str(args.get("role", "agent"))
+            role, site = str(args.get("role", "agent")), args.get("site")
             if role not in self.commands:
                 raise ValueError(f"role {role!r}: spawn one of {', '.join(self.commands)}")
-            node_id = keys.check_id(str(args.get("id") or self._fresh_id()), "agent id") if role == "agent" else role
+            if site is not None and (type(site) is not int or not 0 <= site < self.sites):
+                raise ValueError(f"site {site!r}: this run has {self.sites} site(s), numbered 0 to {self.sites - 1}")
+            node_id = self._spawned_id(role, args.get("id"), site)
             if role_of(node_id) != role:
                 raise ValueError(f"{node_id!r} names the {role_of(node_id)}, not an agent: pick another id")
             if self.children.running(node_id) or node_id in self.membership.ids(role):
@@ -147,9 +150,23 @@ class ControlServer:
                 return int(metrics["pid"])
         raise ValueError(f"no process {node_id!r} known to this launcher (see `qrts-swarm ctl list`)")
 
-    def _fresh_id(self) -> str:
+    def _spawned_id(self, role: str, given: Any, site: int | None) -> str:
+        """The id a spawn starts: an agent's given id (in `site`, if named) or the first free one (of `site`); a
+        world's, its site's (the site must be named when the run has several); the coordinator's."""
+        if role == "world":
+            if site is None and self.sites > 1:
+                raise ValueError(f"this run has {self.sites} sites: name the world's with --site (0 to {self.sites - 1})")
+            return keys.world_id(site or 0, self.sites)
+        if role != "agent":
+            return role
+        if given:
+            agent = keys.check_id(str(given), "agent id")
+            if site is not None and agent_site(agent, self.sites) != site:
+                raise ValueError(f"{agent} is in site {agent_site(agent, self.sites)} (agents of site s are a<i> with "
+                                 f"i mod {self.sites} == s): give no --id, or one of site {site}")
+            return agent
         known = set(self.children.procs) | {m.node_id for m in self.membership.history()}
         k = 0
-        while f"a{k}" in known:
+        while f"a{k}" in known or (site is not None and k % self.sites != site):
             k += 1
         return f"a{k}"

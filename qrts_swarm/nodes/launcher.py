@@ -79,7 +79,7 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
         world_metrics = Inbox()
         for world in worlds:
             bus.subscribe(keys.metrics(run_id, "world", world), "metrics", world_metrics)
-        control = ControlServer(bus, supervisor)
+        control = ControlServer(bus, supervisor, cfg.sites)
         bus.declare_token()
         _follow(cfg, children, control, world_metrics, progress, interrupted)
         if interrupted["flag"] or supervisor.failure is not None:

@@ -4,7 +4,6 @@ values it accepts, an agent's random-stream index, and whether rows come from a 
 from __future__ import annotations
 
 import json
-import zlib
 from typing import Any
 
 from qrts_swarm.bus import Bus, Membership, keys
@@ -26,18 +25,6 @@ def bus_refusal(cfg: Config) -> str | None:
 
 def run_q_bound(cfg: Config) -> float:
     return q_bound(reward_bound(cfg.reward), cfg.learning.gamma)
-
-
-def agent_index(agent_id: str) -> int:
-    """The agent's random-stream index: "a5" -> 5 (as in the in-process engine); other ids hash above 10**6."""
-    if agent_id[:1] == "a" and agent_id[1:].isdigit():
-        return int(agent_id[1:])
-    return 1_000_000 + zlib.crc32(agent_id.encode()) % 1_000_000
-
-
-def agent_site(agent_id: str, sites: int) -> int:
-    """The site (arena) of an agent: its index modulo the sites, as core/sites.site_of deals robots."""
-    return agent_index(agent_id) % sites
 
 
 def config_as_data(cfg: Config) -> dict[str, Any]:

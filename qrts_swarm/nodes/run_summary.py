@@ -14,11 +14,12 @@ from qrts_swarm.bus import Bus, keys
 from qrts_swarm.core.config import Config
 from qrts_swarm.core.qrts import swarm_aggregate
 from qrts_swarm.core.state import N_ACTIONS, N_STATES
+from qrts_swarm.core.streams import agent_index
+from qrts_swarm.core.sites import agent_site
 from qrts_swarm.engine import rundir
 from qrts_swarm.engine.run import summarize, write_results
 from qrts_swarm.engine.train import TrainResult
 from qrts_swarm.nodes.agent import checkpoint_path
-from qrts_swarm.nodes.run_config import agent_index, agent_site
 from qrts_swarm.nodes.world_record import load_site_records
 
 

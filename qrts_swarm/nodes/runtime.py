@@ -88,6 +88,7 @@ class NodeRuntime:
         self._metrics_key = keys.metrics(bus.run_id, bus.role, bus.node_id)
         self._host, self._pid = socket.gethostname(), os.getpid()
         self.faults_applied = 0
+        self.site: int | None = None  # a run with sites: the node's site, in every metrics message (monitors group by it)
         self._cpu_at_loop: float | None = None
         self._crash = crash_plan(bus.node_id)
         bus.subscribe(keys.fault(bus.run_id), "fault", self._on_fault)  # before the token: directives reach us
@@ -117,6 +118,8 @@ class NodeRuntime:
         totals = {f"{name}_{d}": sum(v[field] for v in stats[d].values())
                   for d in ("in", "out") for name, field in (("msgs", "messages"), ("bytes", "bytes"))}
         fields = {k: v for k, v in figures.items() if v is not None and np.isfinite(v)}
+        if self.site is not None:
+            fields["site"] = self.site
         faults = self.bus.faults()
         try:
             self.bus.put(self._metrics_key, "metrics", time=time.time(), role=self.bus.role, id=self.bus.node_id,

@@ -34,8 +34,10 @@ from qrts_swarm.core.config import Config
 from qrts_swarm.core.links import COORDINATOR, LinkModel
 from qrts_swarm.core.qrts import MemberTables
 from qrts_swarm.core.state import N_STATES
+from qrts_swarm.core.streams import agent_index
+from qrts_swarm.core.sites import agent_site
 from qrts_swarm.nodes.lockstep import KEEP_AHEAD, Lockstep
-from qrts_swarm.nodes.run_config import agent_index, agent_site, from_member
+from qrts_swarm.nodes.run_config import from_member
 
 RESYNC_EVERY_S = 1.0  # how often the rows of missed row messages are re-fetched by query
 STALE_GRACE_S = 0.1  # staleness K > 0: how long a row may be late after its K ticks before it is skipped

@@ -24,8 +24,8 @@ import time
 
 from qrts_swarm.bus import Bus, Inbox, Membership, keys
 from qrts_swarm.core.config import Config
+from qrts_swarm.core.streams import agent_index
 from qrts_swarm.nodes.lockstep import Lockstep
-from qrts_swarm.nodes.run_config import agent_index
 
 
 class SiteRosters:
@@ -45,8 +45,7 @@ class SiteRosters:
 
     def _from_key(self, key: str, message: dict, box: Inbox) -> None:
         """A roster counts only on its own site's key, and never this world's own (it comes back to it too)."""
-        named = keys.parse(key).node_id
-        if named != str(message["site"]):
+        if keys.parse(key).node_id != keys.site_world_id(message["site"]):
             self.bus.reject("id_mismatch", f"a roster of site {message['site']} on {key}")
         elif message["site"] != self.site:
             if message["tick"] > self.ahead[0] and keys.site_world_id(message["site"]) in self.membership.ids("world"):
@@ -75,8 +74,13 @@ class SiteRosters:
                 theirs.extend(message.get("rows", []))
             return True
 
-        self.lockstep.barrier(tick, set(self.others), "world", take)
+        self.lockstep.barrier(tick, self.others - self._cut_off(), "world", take)
         return sorted(swarm, key=agent_index), theirs
+
+    def _cut_off(self) -> set[str]:
+        """The worlds this node's own faults drop entirely (`fault partition --sites`): not waited for, so the sites
+        on either side learn apart at full speed, as labs whose link is down would, until `heal`."""
+        return {peer for peer, fault in self.bus.faults()["in"].items() if fault["drop_rate"] >= 1.0}
 
     @property
     def missed(self) -> int:

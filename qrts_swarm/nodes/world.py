@@ -39,8 +39,10 @@ from qrts_swarm.core.sites import site_tracks
 from qrts_swarm.core.state import STRAIGHT
 from qrts_swarm.core.streams import world_rng
 from qrts_swarm.core.world import World
+from qrts_swarm.core.streams import agent_index
+from qrts_swarm.core.sites import agent_site
 from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S, Lockstep
-from qrts_swarm.nodes.run_config import CONFIG_REQUEST, agent_index, agent_site, config_as_data, run_q_bound
+from qrts_swarm.nodes.run_config import CONFIG_REQUEST, config_as_data, run_q_bound
 from qrts_swarm.nodes.runtime import NodeRuntime
 from qrts_swarm.nodes.sharing import STALE_GRACE_S, carries_rows
 from qrts_swarm.nodes.site_roster import SiteRosters
@@ -63,6 +65,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
     node = NodeRuntime(bus, out)
     out = site_out(out, site, cfg.sites)  # the record and snapshots of this site
     sited = cfg.sites > 1
+    node.site = site if sited else None
     acts = Inbox()
     carrier = _RowCarrier(cfg, bus, site if sited else None) if carries_rows(cfg) else None
     if carrier is not None and not carrier.coordinator:  # rows and acts through one callback, in sent order

@@ -10,22 +10,43 @@ let run = null;
 const $ = (id) => document.getElementById(id);
 const fmt = (v, digits = 3) => (v === null || v === undefined ? "-" : typeof v === "number" ? +v.toFixed(digits) : v);
 
+// One arena per site, in a grid (a robot's pose is in its own arena's frame); one site: the whole canvas.
 function drawArena(frame) {
   const canvas = $("arena"), ctx = canvas.getContext("2d");
-  const [xMin, xMax, yMin, yMax] = run.arena, margin = 0.08;
-  const scale = Math.min(canvas.width / (xMax - xMin + 2 * margin), canvas.height / (yMax - yMin + 2 * margin));
-  const px = (x) => (x - xMin + margin) * scale, py = (y) => canvas.height - (y - yMin + margin) * scale;
+  const columns = Math.ceil(Math.sqrt(run.tracks.length)), rows = Math.ceil(run.tracks.length / columns);
+  const width = canvas.width / columns, height = canvas.height / rows;
+  const ticks = Object.fromEntries((frame.sites || []).map((s) => [s.site, s.tick]));
   ctx.clearRect(0, 0, canvas.width, canvas.height);
+  canvas.dataset.sites = run.tracks.length;
+  if (run.tracks.length > 1) canvas.setAttribute("aria-label", `the arenas of ${run.tracks.length} sites, each its track and robots`);
+  run.tracks.forEach((track, site) => {
+    const robots = frame.robots.filter((robot) => (robot.site || 0) === site);
+    const label = run.tracks.length > 1 ? `site ${site}   tick ${fmt(ticks[site])}` : null;
+    drawSite(ctx, track, robots, (site % columns) * width, Math.floor(site / columns) * height, width, height, label);
+  });
+  $("robots").replaceChildren(...frame.robots.map((robot) => {
+    const item = document.createElement("li");
+    item.dataset.id = robot.id; item.dataset.state = robot.state; item.className = robot.state;
+    item.textContent = `${robot.id} ${robot.state}`;
+    return item;
+  }));
+}
+
+function drawSite(ctx, track, robots, left, top, width, height, label) {
+  const [xMin, xMax, yMin, yMax] = run.arena, margin = 0.08;
+  const scale = Math.min(width / (xMax - xMin + 2 * margin), height / (yMax - yMin + 2 * margin));
+  const px = (x) => left + (x - xMin + margin) * scale, py = (y) => top + height - (y - yMin + margin) * scale;
   ctx.strokeStyle = "#000"; ctx.lineWidth = 1.5;
   ctx.strokeRect(px(xMin), py(yMax), (xMax - xMin) * scale, (yMax - yMin) * scale);
+  if (label) { ctx.fillStyle = "#000"; ctx.font = "11px sans-serif"; ctx.fillText(label, px(xMin) + 4, py(yMax) + 13); }
   const ring = new Path2D();
-  for (const border of [run.track.outer, run.track.inner]) {
+  for (const border of [track.outer, track.inner]) {
     border.forEach(([x, y], i) => (i ? ring.lineTo(px(x), py(y)) : ring.moveTo(px(x), py(y))));
     ring.closePath();
   }
   ctx.fillStyle = "#e8e8e8"; ctx.fill(ring, "evenodd");
   ctx.strokeStyle = "#555"; ctx.lineWidth = 1.2; ctx.stroke(ring);
-  for (const robot of frame.robots) {
+  for (const robot of robots) {
     const [x, y, theta] = robot.pose, r = ROBOT_RADIUS * scale;
     ctx.beginPath(); ctx.arc(px(x), py(y), r, 0, 2 * Math.PI);
     ctx.fillStyle = COLOURS[robot.state]; ctx.fill();
@@ -35,12 +56,6 @@ function drawArena(frame) {
     ctx.strokeStyle = "#000"; ctx.lineWidth = 1.5; ctx.stroke();
     ctx.fillStyle = "#000"; ctx.font = "11px sans-serif"; ctx.fillText(robot.id, px(x) + r + 2, py(y) - r);
   }
-  $("robots").replaceChildren(...frame.robots.map((robot) => {
-    const item = document.createElement("li");
-    item.dataset.id = robot.id; item.dataset.state = robot.state; item.className = robot.state;
-    item.textContent = `${robot.id} ${robot.state}`;
-    return item;
-  }));
 }
 
 function drawCurve(id, ticks, values, label, yRange) {

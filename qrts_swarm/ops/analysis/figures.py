@@ -32,6 +32,7 @@ from matplotlib.path import Path as MplPath
 from qrts_swarm.core.config import RobotConfig
 from qrts_swarm.core.metrics import mcr, movmean, srp_per_episode
 from qrts_swarm.core.tracks import Track, TrackError, create_track, get_track
+from qrts_swarm.core.sites import agent_site
 from qrts_swarm.engine import rundir
 
 FRAME_SIZE = (6.4, 4.4)  # inches: the 3.2 x 2 m arena plus a margin and a title
@@ -150,6 +151,17 @@ class RunData:
         except TrackError as exc:
             raise RenderError(f"{self.run / 'run.json'}: its track cannot be loaded: {exc}") from None
 
+    def column_sites(self, n: int) -> np.ndarray:
+        """(n,) the site of each robot column: robot i is in site i mod sites (core/sites.py); a bus run's columns
+        are its agents in summary.json's `agent_ids` (a spawned a5 is column 4 of a0-a3, a5), each in its site."""
+        try:
+            ids = json.loads((self.run / "summary.json").read_text()).get("agent_ids")
+        except (OSError, ValueError, AttributeError):
+            ids = None
+        if isinstance(ids, list) and len(ids) == n and all(isinstance(a, str) for a in ids):
+            return np.array([agent_site(a, self.sites) for a in ids], dtype=np.int64)
+        return np.arange(n) % self.sites
+
     def poses(self) -> tuple[np.ndarray, int, np.ndarray]:
         try:
             return rundir.load_poses(self.run / "poses.npz")
@@ -195,7 +207,7 @@ def trajectories_png(data: RunData, out: Path) -> Path:
         return save_png(fig, out, tight_layout=False)
     fig = new_figure(_site_grid_size(data.sites))
     for site, ax in enumerate(_site_axes(fig, data.sites)):
-        robots = np.arange(site, n, data.sites)  # robot i is in site i mod sites (core/sites.py)
+        robots = np.flatnonzero(data.column_sites(n) == site)
         _trajectory_panel(ax, data.site_tracks[site], data.arena, poses, broken, episode, avoiding, robots, colours)
         ax.set_title(_site_title(data, site), fontsize=8)
     fig.suptitle(f"{data.run_id}: {title}, {data.sites} sites", fontsize=9)
@@ -262,7 +274,7 @@ def trajectories_gif(data: RunData, out: Path, frames: int = GIF_FRAMES, fps: in
         fig.clear()
         colours = _colours(poses.shape[2])
         for site, ax in enumerate(_site_axes(fig, data.sites)):  # robot i is in site i mod sites
-            robots = np.arange(site, poses.shape[2], data.sites)
+            robots = np.flatnonzero(data.column_sites(poses.shape[2]) == site)
             draw_arena(ax, data.site_tracks[site], data.arena)
             for i in robots:
                 ax.plot(tail[:, 0, i], tail[:, 1, i], color=colours[i], lw=1.0, alpha=0.8, zorder=2)

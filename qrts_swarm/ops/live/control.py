@@ -152,10 +152,11 @@ class Control:
         """Every node: id, role, pid, host, alive (token), started_by (launcher | external), running."""
         return request(self.bus, "list", timeout=self.timeout)["members"]
 
-    def spawn(self, agent_id: str | None = None, role: str = "agent") -> dict[str, Any]:
-        """Start a new process: an agent (a fresh id a<k> if None; a known id resumes its checkpoint),
-        or the world / coordinator again after a kill."""
-        return request(self.bus, "spawn", {"role": role, **({"id": agent_id} if agent_id else {})}, timeout=self.timeout)
+    def spawn(self, agent_id: str | None = None, role: str = "agent", site: int | None = None) -> dict[str, Any]:
+        """Start a new process: an agent (a fresh id a<k> if None, of `site` if given; a known id resumes its
+        checkpoint), or the world (of `site`, on a run with sites) / coordinator again after a kill."""
+        return request(self.bus, "spawn", {"role": role, **({"id": agent_id} if agent_id else {}),
+                                           **({"site": site} if site is not None else {})}, timeout=self.timeout)
 
     def kill(self, node_id: str) -> dict[str, Any]:
         """SIGKILL (kill -9) one node by id."""

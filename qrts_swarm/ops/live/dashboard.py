@@ -8,7 +8,7 @@ the latest frame; the HTTP side (starlette, served by uvicorn) only reads that f
 client never slows the run. Routes:
 
     GET  /              the page (qrts_swarm/data/dashboard/: HTML, JS and CSS of the package, nothing fetched)
-    GET  /api/run       once: run id, config, arena, the track's borders, whether control is on
+    GET  /api/run       once: run id, config, arena, the track's borders (`tracks`: one per site), whether control is on
     GET  /api/frame     the latest frame (JSON, below)
     GET  /api/stream    Server-Sent Events: one `frame` event of the same JSON every STREAM_S
     POST /api/control   {"op": kill | spawn | stop | cont | heal, "id": node} with the header
@@ -121,7 +121,7 @@ class Dashboard:
 
     def _refresh(self) -> None:
         frame = self.view.frame()
-        report = self.view.monitor.latest.get(("world", "world"), {}).get("time")
+        report = max((m["time"] for (role, _), m in self.view.monitor.latest.items() if role == "world"), default=None)
         if frame["tick"] is not None and report != self._world_report:  # a point per world report (~1 s)
             inside, total = self.view.inside_robot_ticks, self.view.robot_ticks
             done = total - self._counted[1]
@@ -138,10 +138,10 @@ class Dashboard:
             return self.frame
 
     def run_info(self) -> dict[str, Any]:
-        track = self.view.track
+        tracks = [{"name": t.name, "inner": t.inner.round(4).tolist(), "outer": t.outer.round(4).tolist()}
+                  for t in self.view.tracks]
         return {"run_id": self.ref.run_id, "config": self.cfg, "arena": list(self.view.arena),
-                "track": {"name": track.name, "inner": track.inner.round(4).tolist(), "outer": track.outer.round(4).tolist()},
-                "control": self.allow_control}
+                "track": tracks[0], "tracks": tracks, "control": self.allow_control}
 
     # ---- control ----
 

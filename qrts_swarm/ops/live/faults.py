@@ -78,6 +78,8 @@ import numpy as np
 from qrts_swarm.bus import Inbox, keys
 from qrts_swarm.core.qrts import swarm_aggregate
 from qrts_swarm.core.state import N_STATES
+from qrts_swarm.core.sites import agent_site
+from qrts_swarm.nodes.run_config import fetch_config
 from qrts_swarm.ops.live.control import RESEND_EVERY_S, Control, OpsError, Pending, new_request_id, request
 from qrts_swarm.ops.live.monitor import Monitor
 
@@ -170,6 +172,21 @@ class Faults(Control):
             except keys.BadKey as exc:
                 raise OpsError(f"partition: {exc}") from None
         return self.inject("partition", {"groups": groups})
+
+    def partition_sites(self, groups: list[list[int]]) -> list[dict]:
+        """A partition between groups of sites (a run with sites): each group is its sites' worlds and the agents
+        of those sites alive now (agent a<i> is in site i mod K), so the sites learn apart until `heal`."""
+        cfg = fetch_config(self.bus)
+        if cfg is None:
+            raise OpsError(f"run {self.ref.run_id}: no world answered with the run's config; is the run live?")
+        flat = [site for group in groups for site in group]
+        if cfg.sites < 2 or any(not 0 <= site < cfg.sites for site in flat):
+            raise OpsError(f"partition --sites: this run has {cfg.sites} site(s), numbered 0 to {cfg.sites - 1}")
+        if len(flat) != len(set(flat)):
+            raise OpsError("partition --sites: a site is in two groups")
+        agents = self.membership.ids("agent")
+        return self.partition([[keys.site_world_id(s) for s in group] + [a for a in agents if agent_site(a, cfg.sites) in group]
+                               for group in groups])
 
     def heal(self) -> list[dict]:
         return self.inject("heal", {})

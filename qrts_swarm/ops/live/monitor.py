@@ -9,7 +9,8 @@ Each dict: {"time": unix s, "run_id", "tick": the world's last tick (None before
 {"id", "role", "pid", "host", "alive" (token present), "last_seen_s" (since its last metrics; None if
 never), "tick", "ticks_per_s", "epsilon", "mcr" (world) / "reward" (agent), "msgs_in_per_s",
 "msgs_out_per_s", "bytes_in_per_s", "bytes_out_per_s", "rejected", "dropped_in", "dropped_out",
-"faults_active"}], "swarm": {"agents": live agents, "qsw_rows_filled": rows of Q_sw with a non-zero
+"faults_active", "site" (a run with sites: the node's)}], "sites": (a run with sites) [{"site", "world", "alive",
+"tick", "agents": its live agents}], "swarm": {"agents": live agents, "qsw_rows_filled": rows of Q_sw with a non-zero
 value (coordinator; p2p: the fewest over the agents' views), "agreement": fraction of live agents
 whose view digest equals the most common one at the latest digest tick all of them reported
 (None until there is one), "agreement_tick"}}.
@@ -27,7 +28,7 @@ from qrts_swarm.ops.live.control import RunRef, open_bus, resolve
 
 RATE_FIELDS = (("msgs_in", "msgs_in_per_s"), ("msgs_out", "msgs_out_per_s"), ("bytes_in", "bytes_in_per_s"),
                ("bytes_out", "bytes_out_per_s"))
-COPIED_FIELDS = ("tick", "ticks_per_s", "epsilon", "mcr", "reward", "rejected", "dropped_in", "dropped_out",
+COPIED_FIELDS = ("site", "tick", "ticks_per_s", "epsilon", "mcr", "reward", "rejected", "dropped_in", "dropped_out",
                  "faults_active", "rows_filled", "view_tick", "view_crc", "missed", "resyncs")
 DIGESTS_KEPT = 64  # view digests kept per agent (ticks)
 
@@ -80,9 +81,21 @@ class Monitor:
                 elapsed = metrics["time"] - before["time"]
                 row.update({rate: round((metrics.get(f, 0) - before.get(f, 0)) / elapsed, 1) for f, rate in RATE_FIELDS})
             members.append(row)
-        world = self.latest.get(("world", "world"))
-        return {"time": round(now, 3), "run_id": self.ref.run_id, "tick": world["tick"] if world else None,
-                "members": members, "swarm": self.swarm_figures(alive)}
+        sites = self.sites(members)
+        world = self.latest.get(("world", keys.WORLD_ID))
+        # with sites, the slowest live world's tick: the swarm's lockstep is there
+        tick = world["tick"] if world else min((s["tick"] for s in sites if s["alive"] and s["tick"] is not None),
+                                               default=None)
+        return {"time": round(now, 3), "run_id": self.ref.run_id, "tick": tick, "members": members,
+                **({"sites": sites} if sites else {}), "swarm": self.swarm_figures(alive)}
+
+    @staticmethod
+    def sites(members: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        """Per site (a run with sites: its worlds publish `site`): its world, whether alive, its tick, its live agents."""
+        worlds = {m["site"]: m for m in members if m["role"] == "world" and m.get("site") is not None}
+        return [{"site": s, "world": worlds[s]["id"], "alive": worlds[s]["alive"], "tick": worlds[s].get("tick"),
+                 "agents": sum(1 for m in members if m["role"] == "agent" and m["alive"] and m.get("site") == s)}
+                for s in sorted(worlds)]
 
     def swarm_figures(self, alive: set[tuple[str, str]]) -> dict[str, Any]:
         agents = sorted(node_id for role, node_id in alive if role == "agent")
@@ -137,7 +150,7 @@ def watch(run: str | os.PathLike, interval: float = 1.0, options: SessionOptions
             yield monitor.view()
 
 
-COLUMNS = (("id", "id"), ("role", "role"), ("pid", "pid"), ("host", "host"), ("alive", "alive"),
+COLUMNS = (("id", "id"), ("role", "role"), ("site", "site"), ("pid", "pid"), ("host", "host"), ("alive", "alive"),
            ("last_seen_s", "seen s"), ("tick", "tick"), ("ticks_per_s", "ticks/s"), ("epsilon", "eps"),
            ("mcr", "MCR"), ("msgs_in_per_s", "msg/s in"), ("msgs_out_per_s", "msg/s out"),
            ("bytes_in_per_s", "B/s in"), ("bytes_out_per_s", "B/s out"), ("rejected", "rejected"),
@@ -157,14 +170,22 @@ def _cell(row: dict[str, Any], field: str) -> str:
 
 def _swarm_line(view: dict[str, Any]) -> str:
     swarm = view["swarm"]
-    return (f"run {view['run_id']}  tick {view['tick']}  agents {swarm['agents']}  Q_sw rows filled "
+    sites = "".join(f"  site {s['site']}: tick {s['tick']}, {s['agents']} agents" + ("" if s["alive"] else " (world down)")
+                    for s in view.get("sites", []))
+    return (f"run {view['run_id']}  tick {view['tick']}{sites}  agents {swarm['agents']}  Q_sw rows filled "
             f"{swarm['qsw_rows_filled']}  agreement {swarm['agreement']} (tick {swarm['agreement_tick']})")
+
+
+def _columns(view: dict[str, Any]) -> tuple[tuple[str, str], ...]:
+    """The table's columns: `site` only for a run with sites."""
+    return COLUMNS if view.get("sites") else tuple(c for c in COLUMNS if c[0] != "site")
 
 
 def render_text(view: dict[str, Any]) -> str:
     """A plain-text table of one view (for `monitor --once`)."""
-    rows = [[title for _, title in COLUMNS]] + [[_cell(m, f) for f, _ in COLUMNS] for m in view["members"]]
-    widths = [max(len(r[i]) for r in rows) for i in range(len(COLUMNS))]
+    columns = _columns(view)
+    rows = [[title for _, title in columns]] + [[_cell(m, f) for f, _ in columns] for m in view["members"]]
+    widths = [max(len(r[i]) for r in rows) for i in range(len(columns))]
     lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
     return "\n".join([_swarm_line(view), *lines])
 
@@ -176,10 +197,11 @@ def live(views: Iterator[dict[str, Any]]) -> None:
 
     def table(view: dict[str, Any]) -> Table:
         grid = Table(title=_swarm_line(view))
-        for _, title in COLUMNS:
+        columns = _columns(view)
+        for _, title in columns:
             grid.add_column(title, justify="right" if title not in ("id", "role", "host") else "left")
         for member in view["members"]:
-            grid.add_row(*[_cell(member, f) for f, _ in COLUMNS], style=None if member["alive"] else "red")
+            grid.add_row(*[_cell(member, f) for f, _ in columns], style=None if member["alive"] else "red")
         return grid
 
     with Live(auto_refresh=False) as screen:

@@ -3,8 +3,12 @@
     view = ArenaView("runs/first")        # joins the bus as a monitor member
     view.poll(0.5)                        # take in the ticks and metrics that arrived
     frame = view.frame()                  # {"time", "tick", "ticks_per_s", "mcr", "members", "partition",
-                                          #  "faults", "robots": [{"id", "pose", "state", "group"}]}
+                                          #  "faults", "robots": [{"id", "pose", "state", "group", "site"}],
+                                          #  "sites": [{"site", "tick"}] (a run with sites)}
     view.draw(fig)                        # the arena, the track, every robot with its id and heading
+
+A run with sites is a grid of arenas, one per site (each with its own track), fed by every site's world's
+ticks (`site/*/tick`); a robot's pose is in its own arena's frame, and `tick` is the slowest site's.
 
 A robot's state: `learning` (its token alive, in the tick's lockstep, no robot within the nearby
 distance), `avoiding` (the same, handed to collision avoidance), `holding` (its token is alive but the
@@ -30,7 +34,7 @@ from matplotlib.patches import Circle
 
 from qrts_swarm.bus import Inbox, SessionOptions, keys
 from qrts_swarm.core.config import Config
-from qrts_swarm.core.tracks import get_track
+from qrts_swarm.core.sites import site_tracks
 from qrts_swarm.engine import rundir
 from qrts_swarm.ops.analysis import figures
 from qrts_swarm.ops.live.control import RunRef, resolve
@@ -39,6 +43,11 @@ from qrts_swarm.ops.live.monitor import Monitor
 GROUP_COLOURS = ("#1f77b4", "#9467bd", "#8c564b", "#e377c2", "#17becf")  # outlines of partition groups
 STATE_COLOURS = {"learning": "#2ca02c", "avoiding": figures.AVOIDING_COLOUR, "holding": "#ff7f0e",
                  "gone": "#bbbbbb"}
+
+
+def _site_of_world(world_id: str | None) -> int:
+    """The site of a world's id: "world" (or a key without one) is site 0's, "world-<s>" site s's."""
+    return int(world_id.rpartition("-")[2]) if world_id and world_id.startswith(f"{keys.WORLD_ID}-") else 0
 
 
 class ViewError(ValueError):
@@ -53,33 +62,41 @@ class ArenaView:
         if ref.out is None or not (ref.out / "run.json").exists():
             raise ViewError(f"{run}: the view needs the run directory (its run.json names the track)")
         cfg = Config.from_dict(json.loads((ref.out / "run.json").read_text())["config"])
-        self.track, self.arena = get_track(cfg.track), cfg.robot.arena
+        self.tracks, self.arena, self.sites = site_tracks(cfg), cfg.robot.arena, cfg.sites
         self.monitor = Monitor(ref, options)
         self.ticks = Inbox()
-        self.monitor.bus.subscribe(keys.tick(ref.run_id), "tick", self.ticks)
+        self.monitor.bus.subscribe(keys.tick(ref.run_id) if self.sites == 1 else keys.site_ticks_all(ref.run_id),
+                                   "tick", self.ticks)
         self.faults = Inbox()
         self.monitor.bus.subscribe(keys.fault(ref.run_id), "fault", self.faults)
         self.partition: list[list[str]] = []  # the groups of the last partition directive (healed: none)
         self.faults_active: list[dict[str, Any]] = []  # every directive since the last heal: {"op", "args", "time"}
         self.inside_robot_ticks = self.robot_ticks = 0  # over every tick taken in: eq. 5's counts
-        self.latest: dict[str, Any] | None = None
-        self._world_joined: float | None = None
+        self.latest: dict[str, Any] | None = None  # the newest tick of any site
+        self.site_latest: dict[int, dict[str, Any]] = {}  # each site's newest tick
+        self._world_joined: dict[str, float] = {}
         self.last_pose: dict[str, np.ndarray] = {}  # every agent ever listed: where it was last seen
+        self.site_of: dict[str, int] = {}  # every agent ever listed: its site
 
     def poll(self, timeout: float = 0.0) -> int:
         """Take in the ticks and metrics that arrived (waiting up to `timeout` for a tick); returns the ticks."""
         items = self.ticks.drain(timeout)
-        world = [m.joined for m in self.monitor.membership.history() if m.role == "world" and m.alive]
-        if world and world[-1] != self._world_joined:  # a (re)started world counts from its snapshot again
-            self._world_joined, self.latest = world[-1], None
-        for _, message in items:
+        for member in self.monitor.membership.history():
+            if member.role == "world" and member.alive and self._world_joined.get(member.node_id) != member.joined:
+                self._world_joined[member.node_id] = member.joined  # a (re)started world counts from its snapshot again
+                self.site_latest.pop(_site_of_world(member.node_id), None)
+                self.latest = None
+        for key, message in items:
+            site = _site_of_world(keys.parse(key).node_id)
+            if site not in self.site_latest or message["tick"] > self.site_latest[site]["tick"]:
+                self.site_latest[site] = message
             if self.latest is None or message["tick"] > self.latest["tick"]:
                 self.latest = message
             self.inside_robot_ticks += int(np.count_nonzero(message["inside"]))
             self.robot_ticks += len(message["agents"])
-        if self.latest is not None:
-            for i, agent in enumerate(self.latest["agents"]):
-                self.last_pose[agent] = np.asarray(self.latest["poses"])[:, i]
+        for site, latest in self.site_latest.items():
+            for i, agent in enumerate(latest["agents"]):
+                self.last_pose[agent], self.site_of[agent] = np.asarray(latest["poses"])[:, i], site
         for _, directive in self.faults.drain():
             if directive["op"] == "partition":
                 self.partition = [[str(m) for m in group] for group in directive["args"].get("groups", [])]
@@ -93,49 +110,69 @@ class ArenaView:
 
     def frame(self) -> dict[str, Any]:
         """The state to draw: the tick, the world's rate and MCR, and every robot known so far."""
-        listed = {} if self.latest is None else {a: i for i, a in enumerate(self.latest["agents"])}
+        listed = {a: (message, i) for message in self.site_latest.values() for i, a in enumerate(message["agents"])}
         alive = set(self.monitor.membership.ids("agent"))
         robots = []
         for agent, pose in sorted(self.last_pose.items()):
             if agent not in alive:
                 state = "gone"
             elif agent in listed:
-                state = "avoiding" if bool(self.latest["nearby"][listed[agent]]) else "learning"
+                message, i = listed[agent]
+                state = "avoiding" if bool(message["nearby"][i]) else "learning"
             else:
                 state = "holding"
             group = next((g for g, members in enumerate(self.partition) if agent in members), None)
-            robots.append({"id": agent, "pose": [round(float(v), 4) for v in pose], "state": state, "group": group})
-        world = self.monitor.latest.get(("world", keys.WORLD_ID), {})
-        return {"time": round(time.time(), 3), "tick": None if self.latest is None else int(self.latest["tick"]),
-                "ticks_per_s": world.get("ticks_per_s"),
-                "mcr": world.get("mcr"), "members": sorted(alive), "partition": self.partition,
-                "faults": [{k: f[k] for k in ("op", "args", "time")} for f in self.faults_active], "robots": robots}
+            robots.append({"id": agent, "pose": [round(float(v), 4) for v in pose], "state": state, "group": group,
+                           "site": self.site_of[agent]})
+        worlds = [m for (role, _), m in sorted(self.monitor.latest.items()) if role == "world"]
+        rates, mcrs = [w["ticks_per_s"] for w in worlds if "ticks_per_s" in w], [w["mcr"] for w in worlds if "mcr" in w]
+        ticks = [int(m["tick"]) for m in self.site_latest.values()]
+        return {"time": round(time.time(), 3), "tick": min(ticks) if ticks else None,  # the slowest site's
+                "ticks_per_s": min(rates) if rates else None, "mcr": float(np.mean(mcrs)) if mcrs else None,
+                "members": sorted(alive), "partition": self.partition,
+                "faults": [{k: f[k] for k in ("op", "args", "time")} for f in self.faults_active], "robots": robots,
+                **({"sites": [{"site": s, "tick": int(m["tick"])} for s, m in sorted(self.site_latest.items())]}
+                   if self.sites > 1 else {})}
 
     def draw(self, fig, frame: dict[str, Any] | None = None) -> dict[str, Any]:
         """Draw `frame` (default: the current one) on `fig`; returns it."""
         frame = frame or self.frame()
         fig.clear()
-        ax = fig.add_axes((0.01, 0.01, 0.98, 0.9))
-        figures.draw_arena(ax, self.track, self.arena)
-        if frame["robots"]:
-            poses = np.array([r["pose"] for r in frame["robots"]]).T
-            figures.draw_robots(ax, poses, colours=[STATE_COLOURS[r["state"]] for r in frame["robots"]])
-            for robot in frame["robots"]:
-                if robot["group"] is not None:  # a ring in the group's colour around the robot
-                    ax.add_patch(Circle(robot["pose"][:2], 1.9 * figures.ROBOT_RADIUS, fill=False, lw=2.0,
-                                                edgecolor=GROUP_COLOURS[robot["group"] % len(GROUP_COLOURS)], zorder=6))
-            for robot in frame["robots"]:
-                ax.annotate(robot["id"], (robot["pose"][0], robot["pose"][1]), xytext=(6, 6), textcoords="offset points",
-                            fontsize=8, zorder=6)
+        columns = int(np.ceil(np.sqrt(self.sites)))
+        rows = int(np.ceil(self.sites / columns))
+        width, height = 0.98 / columns, 0.9 / rows
+        for site in range(self.sites):  # one arena per site, in a grid
+            ax = fig.add_axes((0.01 + width * (site % columns), 0.01 + height * (rows - 1 - site // columns),
+                               width, height))
+            figures.draw_arena(ax, self.tracks[site], self.arena)
+            self._draw_robots(ax, [r for r in frame["robots"] if r["site"] == site])
+            if self.sites > 1:
+                ticks = {s["site"]: s["tick"] for s in frame.get("sites", [])}
+                ax.text(0.01, 0.98, f"site {site}   tick {ticks.get(site, '-')}", transform=ax.transAxes,
+                        fontsize=8, va="top")
         counts = {s: sum(r["state"] == s for r in frame["robots"]) for s in STATE_COLOURS}
         rate = "-" if frame["ticks_per_s"] is None else f"{frame['ticks_per_s']:,.0f}"
         mcr = "-" if frame["mcr"] is None else f"{frame['mcr']:+.3f}"
-        ax.set_title(f"tick {frame['tick'] if frame['tick'] is not None else '-'}   {rate} ticks/s   MCR {mcr}   "
+        fig.suptitle(f"tick {frame['tick'] if frame['tick'] is not None else '-'}   {rate} ticks/s   MCR {mcr}   "
                      f"members {', '.join(frame['members']) or '-'}\n"
                      + "   ".join(f"{state} {counts[state]}" for state in STATE_COLOURS)
                      + (f"   partition {' | '.join(','.join(g) for g in frame['partition'])}" if frame["partition"] else ""),
-                     fontsize=9)
+                     fontsize=9, y=0.985)
         return frame
+
+    @staticmethod
+    def _draw_robots(ax, robots: list[dict[str, Any]]) -> None:
+        """Robots of one arena: discs in their state's colour, a ring in their partition group's, their ids."""
+        if not robots:
+            return
+        figures.draw_robots(ax, np.array([r["pose"] for r in robots]).T,
+                            colours=[STATE_COLOURS[r["state"]] for r in robots])
+        for robot in robots:
+            if robot["group"] is not None:  # a ring in the group's colour around the robot
+                ax.add_patch(Circle(robot["pose"][:2], 1.9 * figures.ROBOT_RADIUS, fill=False, lw=2.0,
+                                    edgecolor=GROUP_COLOURS[robot["group"] % len(GROUP_COLOURS)], zorder=6))
+            ax.annotate(robot["id"], (robot["pose"][0], robot["pose"][1]), xytext=(6, 6), textcoords="offset points",
+                        fontsize=8, zorder=6)
 
     def close(self) -> None:
         self.monitor.close()
