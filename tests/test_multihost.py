@@ -160,3 +160,73 @@ def test_partition_and_heal_across_three_hosts(tmp_path):
     print(json.dumps({"dropped_s": round(dropped_s, 2), "rejoin_s": round(rejoin_s, 2), "left_tick": left,
                       "rejoined_tick": rejoined, "partition_ticks": partition_ticks, "ticks": world["ticks"],
                       "a1_acts_after_rejoin": int(after), "deadline_misses": world["deadline_misses"]}))
+
+
+def test_two_sites_on_two_hosts_learn_on_through_a_cut_and_rejoin(tmp_path):
+    """Site 0 (its world, a0, a2) on h2, site 1 (its world, a1, a3) on h3, the coordinator on h1. The h1-h3 link goes
+    down: site 0 keeps ticking and learning with the coordinator, site 1 ticks on alone; up again, the two worlds
+    are in lockstep once more and site 1's learning reaches the coordinator."""
+    prefix = f"q{random.randrange(10**4):04d}"
+    namespaces_or_skip(prefix)
+    out, logs = tmp_path / "run", tmp_path / "logs"
+    out.mkdir(), logs.mkdir()
+    cfg = Config(agents=4, sites=2, iterations=200_000, episodes=1, aggregation="coordinator", seed=3)
+    (out / "config.json").write_text(json.dumps(cfg.to_dict()))
+    hosts = Hosts(prefix, logs)
+    local = f"tcp/127.0.0.1:{PORT}"
+    timing = ["--lease-ms", str(LEASE_MS)]
+    node = ["--run", RUN, "--mode", "client", "--connect", local, "--out", str(out), "--deadline", str(DEADLINE_S),
+            "--config", str(out / "config.json"), *timing]
+    try:
+        hosts.start("h1", "router-h1", "router", "--zenoh-config", str(REPO / "deploy" / "router-world-host.json5"),
+                    "--listen", local, "--listen", f"tcp/10.77.12.1:{PORT}", "--listen", f"tcp/10.77.13.1:{PORT}", *timing)
+        for host, link in (("h2", "12"), ("h3", "13")):
+            hosts.start(host, f"router-{host}", "router", "--zenoh-config", str(REPO / "deploy" / "router-agent-host.json5"),
+                        "--connect", f"tcp/10.77.{link}.1:{PORT}", *timing)
+        for name in ("router-h1", "router-h2", "router-h3"):
+            wait_for(lambda: "router listening" in hosts.log(name), 20, f"{name} up")
+        hosts.start("h1", "coordinator", "coordinator", *node, "--checkpoint-every", "0")
+        for agent, host in (("a0", "h2"), ("a2", "h2"), ("a1", "h3"), ("a3", "h3")):
+            hosts.start(host, agent, "agent", *node, "--id", agent, "--checkpoint-every", "0")
+        hosts.start("h2", "world-0", "world", *node, "--site", "0")
+        hosts.start("h3", "world-1", "world", *node, "--site", "1")
+        wait_for(lambda: "in lockstep with world-1" in hosts.log("world-0"), 40, "the two sites in lockstep")
+        time.sleep(3.0)  # learning across the hosts
+
+        subprocess.run(["bash", str(NETNS), "link", prefix, "13", "down"], check=True, timeout=10)
+        wait_for(lambda: "in lockstep with no other site" in hosts.log("world-0"), 15, "site 0 going on alone")
+        wait_for(lambda: "in lockstep with no other site" in hosts.log("world-1"), 15, "site 1 going on alone")
+        time.sleep(3.0)
+        subprocess.run(["bash", str(NETNS), "link", prefix, "13", "up"], check=True, timeout=10)
+        wait_for(lambda: hosts.log("world-0").count("in lockstep with world-1") >= 2, 40, "site 1 back in lockstep")
+        time.sleep(4.0)  # site 1's rows reach the coordinator again
+        hosts.stop("world-0", "world-1")
+        hosts.stop("coordinator", "a0", "a1", "a2", "a3")
+        hosts.stop("router-h2", "router-h3", "router-h1")
+    finally:
+        hosts.close()
+        subprocess.run(["bash", str(NETNS), "down", prefix], capture_output=True, timeout=30)
+
+    def lockstep_ticks(world: str) -> list[tuple[int, str]]:  # (tick, with whom) at each change
+        return [(int(line.split(" at tick ")[1].split()[0]), line.split(" in lockstep with ")[1].strip())
+                for line in hosts.log(world).splitlines() if " in lockstep with " in line]
+
+    changes = lockstep_ticks("world-0")
+    cut, back = next(t for t, w in changes if w == "no other site"), [t for t, w in changes if w == "world-1"][-1]
+    assert cut < back, changes
+    with np.load(out / "site-0" / "world.npz") as data:  # site 0 never stopped: a0 and a2 on every tick
+        present = data["present"]
+    assert present[cut:back].all() and back - cut > 50, (cut, back)
+    with np.load(out / "site-1" / "world.npz") as data:
+        site1_rewards, site1_present = data["rewards"], data["present"]
+    site1 = json.loads((out / "site-1" / "world.json").read_text())
+    assert site1_present[max(back, 0):].any() and np.isfinite(site1_rewards[back:]).any(), "site 1 acted after the rejoin"
+    assert site1["ticks"] >= back  # site 1 is at the swarm's tick again
+    q_sw, meta, member_tables = rundir.load_tables(out / "coordinator.npz")
+    for agent in ("a0", "a1"):  # each site's learning reached the coordinator, site 1's after the rejoin
+        final, agent_meta, _ = rundir.load_tables(out / "agents" / f"{agent}.npz")
+        np.testing.assert_array_equal(member_tables[meta["members"].index(agent)], final)
+    assert rundir.load_tables(out / "agents" / "a1.npz")[1]["tick"] > back
+    np.testing.assert_array_equal(q_sw, swarm_aggregate(member_tables))
+    print(json.dumps({"cut_tick": cut, "back_tick": back, "site0_ticks": int(present.shape[0]),
+                      "site1_ticks": site1["ticks"], "lockstep_changes": changes}))

@@ -19,6 +19,7 @@ replay. A world that hears no other one (every world starting again) goes on fro
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 
@@ -26,6 +27,8 @@ from qrts_swarm.bus import Bus, Inbox, Membership, keys
 from qrts_swarm.core.config import Config
 from qrts_swarm.core.streams import agent_index
 from qrts_swarm.nodes.lockstep import Lockstep
+
+log = logging.getLogger("qrts_swarm.nodes.site_roster")
 
 
 class SiteRosters:
@@ -41,7 +44,9 @@ class SiteRosters:
         bus.publisher(self.key)
         box = Inbox()
         bus.subscribe(keys.roster_all(bus.run_id), "roster", lambda key, message: self._from_key(key, message, box))
-        self.lockstep = Lockstep(box, membership, stop, deadline_s, name=keys.world_id(site, cfg.sites))
+        self.name = keys.world_id(site, cfg.sites)
+        self.lockstep = Lockstep(box, membership, stop, deadline_s, name=self.name)
+        self.linked: set[str] | None = None  # the other worlds in lockstep with this one at the last tick
 
     def _from_key(self, key: str, message: dict, box: Inbox) -> None:
         """A roster counts only on its own site's key, and never this world's own (it comes back to it too)."""
@@ -74,7 +79,11 @@ class SiteRosters:
                 theirs.extend(message.get("rows", []))
             return True
 
-        self.lockstep.barrier(tick, self.others - self._cut_off(), "world", take)
+        linked = (self.others & set(self.membership.ids("world"))) - self._cut_off()
+        if linked != self.linked:  # a site's world left, was cut off, or is back: said once, with the tick
+            log.info("%s: at tick %d in lockstep with %s", self.name, tick, ", ".join(sorted(linked)) or "no other site")
+            self.linked = linked
+        self.lockstep.barrier(tick, set(linked), "world", take)
         return sorted(swarm, key=agent_index), theirs
 
     def _cut_off(self) -> set[str]:

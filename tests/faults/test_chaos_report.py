@@ -21,34 +21,38 @@ from .conftest import wait_until
 
 
 class ProcStates:
-    """The kernel's view of one process, polled from /proc every 5 ms: when it was stopped (state T)."""
+    """The kernel's view of one process, polled from /proc every 5 ms: when it was stopped (state T). A change
+    happened between the poll before it and the poll that saw it: on a loaded machine a poll can come 100 ms late,
+    so both ends are kept."""
 
     def __init__(self, pid: int):
         self.pid, self.state = pid, None
-        self.changes: list[tuple[float, str]] = []  # (Unix time, new state)
+        self.changes: list[tuple[float, str, float]] = []  # (Unix time seen, new state, time of the poll before)
         self._done = threading.Event()
         self._thread = threading.Thread(target=self._poll, daemon=True)
         self._thread.start()
 
     def _poll(self) -> None:
+        before = time.time()
         while not self._done.wait(0.005):
             state = _process_state(self.pid) or "gone"
             if state != self.state:
                 self.state = state
-                self.changes.append((time.time(), state))
+                self.changes.append((time.time(), state, before))
+            before = time.time()
 
     def close(self) -> None:
         self._done.set()
         self._thread.join(timeout=2)
 
-    def stopped_intervals(self) -> list[tuple[float, float]]:
-        """(from, to) Unix times of every stretch in state T that ended."""
+    def stopped_intervals(self) -> list[tuple[float, float, float]]:
+        """(from, to, to at the earliest) Unix times of every stretch in state T that ended."""
         intervals, since = [], None
-        for at, state in self.changes:
+        for at, state, before in self.changes:
             if state == "T" and since is None:
                 since = at
             elif state != "T" and since is not None:
-                intervals.append((since, at))
+                intervals.append((since, at, before))
                 since = None
         return intervals
 
@@ -125,12 +129,13 @@ def test_a_router_stop_in_chaos_ends_on_its_schedule(swarm_factory):
     stops = states.stopped_intervals()
     assert len(events) >= 2 and all(e["applied"] and e["kind"] == "stop" for e in events)
     assert len(stops) == len(events), (stops, events)
-    for event, (began, ended) in zip(events, stops):
+    for event, (began, ended, ended_earliest) in zip(events, stops):
         planned = report["started_at"] + event["planned_end_s"]
         assert event["planned_end_s"] == pytest.approx(event["at_s"] + event["hold_s"], abs=0.002)
         assert abs(ended - planned) <= 1.0, (event, ended - planned)  # SIGCONT came on time (the kernel says)
         assert abs(event["ended_s"] - event["planned_end_s"]) <= 1.0, event  # and the report says so too,
-        assert -0.05 <= event["ended_s"] - (ended - report["started_at"]) <= 0.3, event  # at the kernel's time
+        # at the kernel's time: between the two polls around the change (50 ms before the first, 0.3 s after the last)
+        assert ended_earliest - report["started_at"] - 0.05 <= event["ended_s"] <= ended - report["started_at"] + 0.3, event
         assert event["late_s"] == pytest.approx(event["ended_s"] - event["planned_end_s"], abs=0.002)
         assert "heal_retries" not in event  # the launcher's SIGCONT came: no retry was needed
     assert report["late_heals"] == [] and not report["stopped"]
@@ -162,9 +167,9 @@ def test_a_router_heal_the_launcher_cannot_send_is_retried_from_here_and_reporte
         states.close()
         os.kill(launcher_pid, signal.SIGCONT)
     [event] = report["faults"]
-    [(_, ended)] = states.stopped_intervals()
+    [(_, ended, ended_earliest)] = states.stopped_intervals()
     planned = report["started_at"] + event["planned_end_s"]
     assert ended - planned == pytest.approx(HEAL_GRACE_S, abs=0.3)  # continued by the chaos's retry, not before
     assert event["heal_retries"] >= 1 and event["late_s"] >= HEAL_GRACE_S
-    assert event["ended_s"] >= ended - report["started_at"] - 0.05
+    assert event["ended_s"] >= ended_earliest - report["started_at"] - 0.05
     assert report["late_heals"] == [0]
