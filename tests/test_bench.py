@@ -3,6 +3,7 @@ speed targets live in the benchmarks and docs/performance.md, never in unit test
 
 import json
 
+import pytest
 from click.testing import CliRunner
 
 from qrts_swarm.cli.main import cli
@@ -109,3 +110,14 @@ def test_scale_reports_each_swarm_beside_8_robots_on_one_site():
             assert case["met"] is (None if case["goal_ratio"] is None else case["ratio_to_8"] <= case["goal_ratio"])
     text = bench.format_report(json.loads(result.output))
     assert "robots=256 sites=32" in text and "goal <= 34.0x" in text
+    bus = json.loads(result.output)["benchmarks"]["scale"]["bus_cases"]  # --quick: 8 and 16 agents, 8 per site
+    assert [(c["aggregation"], c["agents"], c["sites"]) for c in bus] == \
+        [(a, n, n // 8) for a in ("coordinator", "p2p") for n in bench.BUS_SCALE_AGENTS[:2]]
+    for case in bus:
+        assert case["cpu_ms_per_agent_tick"] > 0 and case["ticks_per_s"] > 0 and case["agent_mib_max"] > 10
+        roles = set(case["cpu_ms_per_tick_by_role"]) - {"total"}
+        assert roles == ({"world", "agent", "coordinator"} if case["aggregation"] == "coordinator" else {"world", "agent"})
+        assert case["cpu_ms_per_agent_tick"] == pytest.approx(case["cpu_ms_per_tick_by_role"]["total"] / case["agents"],
+                                                            abs=1e-3)
+    assert [c["cpu_ratio_to_8"] for c in bus if c["agents"] == 8] == [1.0, 1.0]
+    assert "ms CPU per agent-tick" in text

@@ -6,9 +6,7 @@ other site ticks on."""
 from __future__ import annotations
 
 import json
-import os
 import re
-import signal
 import subprocess
 import sys
 import time
@@ -22,8 +20,8 @@ from qrts_swarm.core.config import Config, LinkConfig
 from qrts_swarm.engine import rundir
 from qrts_swarm.engine.run import summarize
 from qrts_swarm.engine.train import train
-from processes import kill_processes_with, processes_with  # tests/processes.py
-from test_distributed import LiveRun  # tests/test_distributed.py
+from processes import kill_processes_with  # tests/processes.py
+from test_distributed import LiveRun, cli  # tests/test_distributed.py
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -91,7 +89,10 @@ def test_a_world_refuses_a_site_the_run_does_not_have_in_one_line(tmp_path):
 
 
 @pytest.mark.timeout(300)
-def test_a_sites_world_killed_mid_run_restarts_from_its_snapshot_while_the_other_site_ticks_on(tmp_path):
+def test_a_sites_world_killed_mid_run_resumes_from_its_snapshot_while_the_other_site_ticks_on(tmp_path):
+    """`ctl kill world-1` (a kill -9 the launcher does not restart by itself), 3 s down, `ctl spawn --role world
+    --site 1`: site 0 ticks on meanwhile, never stalling past the deadline, and site 1 comes back from its own
+    snapshot at the swarm's tick."""
     out = tmp_path / "run"
     live = LiveRun(out, "--agents", "4", "--sites", "2", "--aggregation", "p2p", "--episodes", "1",
                    "--iterations", "4000", "--deadline", "1")
@@ -104,9 +105,13 @@ def test_a_sites_world_killed_mid_run_restarts_from_its_snapshot_while_the_other
         while not snapshot.exists() and time.monotonic() < deadline:
             time.sleep(0.1)
         assert snapshot.exists(), "site 1's world wrote no snapshot"
-        [pid] = [p for p, cmd in processes_with(str(out)).items() if " world " in cmd and "--site 1" in cmd]
-        os.kill(pid, signal.SIGKILL)
+        subprocess.run(cli("ctl", "--run", str(out), "kill", "world-1"), check=True, capture_output=True, timeout=30)
         killed_at = time.monotonic()
+        time.sleep(3.0)
+        spawned = subprocess.run(cli("ctl", "--run", str(out), "spawn", "--role", "world", "--site", "1"),
+                                 capture_output=True, text=True, timeout=30)
+        assert spawned.returncode == 0 and spawned.stdout.startswith("spawned world world-1 "), spawned
+        spawned_at = time.monotonic()
         summary = live.finish(timeout=240)
     finally:
         live.close()
@@ -114,14 +119,13 @@ def test_a_sites_world_killed_mid_run_restarts_from_its_snapshot_while_the_other
     resumed = int(re.search(r"resumed from its snapshot at tick (\d+)", log).group(1))
     joined = int(re.search(r"site 1 joins the other sites at tick (\d+)", log).group(1))
     assert 0 < resumed < joined  # from its own snapshot, then on at the swarm's tick: site 0 never waited
-    [crash] = summary["crashes"]
-    assert crash["id"] == "world-1" and crash["restarted"] and crash["cause"].startswith("killed by SIGKILL")
-    down = [tick for at, tick in arrivals if at > killed_at and tick < joined]
-    assert len(down) > 10  # site 0 ticked on while site 1's world was down
+    assert summary["crashes"] == [] and summary["status"] != "failed"
+    down = [tick for at, tick in arrivals if killed_at + 1.0 < at < spawned_at]
+    assert len(down) > 30 and down == sorted(down)  # site 0 ticked on while site 1's world was down
     ticks = [tick for _, tick in arrivals]
     assert ticks == sorted(ticks) and ticks[-1] == 3999
     gaps = np.diff([at for at, _ in arrivals])
     assert gaps.max() < 1.0 + 2.0, gaps.max()  # no stall past the 1 s deadline (and a loaded machine's margin)
     record = json.loads((out / "site-1" / "world.json").read_text())
     assert record["ticks"] == 4000 and {m["id"] for m in record["members"]} == {"a1", "a3"}
-    assert [s["agents"] for s in summary["sites"]] == [2, 2] and summary["status"] != "failed"
+    assert [s["agents"] for s in summary["sites"]] == [2, 2]

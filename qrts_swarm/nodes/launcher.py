@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from qrts_swarm.bus import Bus, Inbox, SessionOptions, free_port, keys, loopback_endpoint
+from qrts_swarm.bus.session import DEFAULT_LEASE_MS
 from qrts_swarm.core.config import Config
 from qrts_swarm.engine import rundir
 from qrts_swarm.engine.run import ProgressBar, new_run_id
@@ -31,6 +32,7 @@ from qrts_swarm.nodes.run_summary import collect_tables, write_run
 from qrts_swarm.nodes.runtime import CHECKPOINT_EVERY
 from qrts_swarm.nodes.supervisor import Supervisor, role_of
 
+LEASE_MS_PER_PROCESS = 60  # a 73-process run (64 agents on 8 sites): 4.4 s
 # a previous run's folders and files in --out: its checkpoints must not be resumed
 STALE_FOLDERS = ("agents", "nodes", "logs", "world")
 STALE_FILES = ("world.json", "world.npz", "coordinator.npz", "coordinator.prev.npz", "summary.json")
@@ -55,13 +57,14 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
     interrupted = {"flag": False}
     previous = signal.signal(signal.SIGINT, lambda *_: interrupted.update(flag=True))
     children, control, bus = Children(out), None, None
+    lease = ["--lease-ms", str(lease_ms(cfg))]
     common = ["--run", run_id, "--mode", "peer", "--listen", "tcp/127.0.0.1:0", "--connect", endpoint, "--out",
-              str(out), "--config", str(out / "run.json"), "--deadline", str(deadline_s)]
+              str(out), "--config", str(out / "run.json"), "--deadline", str(deadline_s), *lease]
     commands: dict[str, Callable[[str], list[str]]] = {
         "agent": lambda agent: ["agent", *common, "--id", agent, "--checkpoint-every", str(checkpoint_every)],
         "coordinator": lambda _: ["coordinator", *common, "--checkpoint-every", str(checkpoint_every)],
         "world": lambda name: ["world", *common, *(["--site", name.rpartition("-")[2]] if cfg.sites > 1 else [])],
-        "router": lambda _: ["router", "--listen", endpoint]}
+        "router": lambda _: ["router", "--listen", endpoint, *lease]}
     supervisor = Supervisor(children, commands)
     start = time.perf_counter()
     try:
@@ -74,7 +77,7 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
         worlds = [keys.world_id(site, cfg.sites) for site in range(cfg.sites)]  # one world server per site
         for world in worlds:
             supervisor.start(world)
-        bus = Bus.open(SessionOptions(mode="client", connect=[endpoint]), run_id, "launcher", keys.LAUNCHER_ID,
+        bus = Bus.open(SessionOptions(mode="client", connect=[endpoint], lease_ms=lease_ms(cfg)), run_id, "launcher", keys.LAUNCHER_ID,
                        q_bound=run_q_bound(cfg), token=False)
         world_metrics = Inbox()
         for world in worlds:
@@ -98,6 +101,13 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
         signal.signal(signal.SIGINT, previous)
     return write_run(cfg, out, run_id, endpoint, tables, time.perf_counter() - start, interrupted["flag"],
                      control.faults if control is not None else [], supervision=supervisor.report())
+
+
+def lease_ms(cfg: Config) -> int:
+    """The Zenoh lease of every node of a run on this machine: the default, or longer for a large swarm, whose
+    processes all share the cores (64 agents starting on 2 cores leave a process unscheduled for over a second)."""
+    processes = cfg.agents + cfg.sites + (cfg.aggregation == "coordinator") + 1
+    return max(DEFAULT_LEASE_MS, LEASE_MS_PER_PROCESS * processes)
 
 
 def _follow(cfg: Config, children: Children, control: ControlServer, world_metrics: Inbox, progress: bool,

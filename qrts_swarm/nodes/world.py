@@ -81,10 +81,11 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
                                                      "result": config_as_data(cfg)})
     roster_changed = threading.Event()  # set by Zenoh's thread on any token change: the loop re-reads the roster
     membership = Membership(bus, on_change=lambda *_: roster_changed.set())
+    # before the token: once the other worlds see it they wait for its rosters, and it must hear theirs
+    rosters = SiteRosters(cfg, bus, membership, site, node.stop, deadline_s) if sited else None
     bus.declare_token()
     tick_key = keys.tick(run_id, site if sited else None)
     bus.publisher(tick_key)
-    rosters = SiteRosters(cfg, bus, membership, site, node.stop, deadline_s) if sited else None
     record = Record()
     acts_barrier = Lockstep(acts, membership, node.stop, deadline_s, name="world", keep_ahead=0)  # no act is early
     if carrier is not None:
@@ -268,16 +269,20 @@ class _Robots:
 def _wait_to_start(cfg: Config, membership: Membership, node: NodeRuntime, timeout: float, site: int = 0,
                    resuming: bool = False) -> bool:
     """Every planned agent (one, when resuming), the coordinator and every site's world present, then SETTLE_S for
-    their declarations to spread. With sites, every planned agent of every site: a world's robots are its site's."""
-    deadline = time.monotonic() + timeout
+    their declarations to spread. With sites, every planned agent of every site: a world's robots are its site's.
+    `timeout` bounds a wait in which nobody new joins (64 agents starting on 2 cores take minutes, but join steadily)."""
     needed = [("agent", 1 if resuming else cfg.agents)] + ([("coordinator", 1)] if cfg.aggregation == "coordinator" else []) \
         + ([("world", cfg.sites)] if cfg.sites > 1 and not resuming else [])
     for role, count in needed:
+        deadline, present = time.monotonic() + timeout, len(membership.ids(role))
         while not membership.wait_for(role, count, timeout=0.2):
             if node.stop.is_set():
                 return False
-            if time.monotonic() > deadline:  # an error exit, so the launcher reports it (not a finished run)
-                raise RuntimeError(f"world: {count} {role}(s) did not join within {timeout:.0f} s")
+            if len(membership.ids(role)) > present:  # still joining: the wait goes on
+                deadline, present = time.monotonic() + timeout, len(membership.ids(role))
+            elif time.monotonic() > deadline:  # an error exit, so the launcher reports it (not a finished run)
+                raise RuntimeError(f"world: {count} {role}(s) did not join ({present} did), none more within "
+                                   f"{timeout:.0f} s")
     node.stop.wait(SETTLE_S)
     return not node.stop.is_set()
 

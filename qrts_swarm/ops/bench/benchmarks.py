@@ -231,6 +231,10 @@ def bench_train(quick: bool) -> dict:
 
 SCALE_CASES = ((8, 1), (16, 2), (64, 8), (256, 32))  # (robots, sites): 8 robots per arena
 SCALE_GOALS = {64: 8.5, 256: 34.0}  # issue "swarms past the paper": at most this many times the 8-robot tick
+BUS_SCALE_AGENTS = (8, 16, 32, 64)  # on the bus, 8 agents per site (--quick: the first two)
+BUS_SCALE_GOAL = 1.25  # CPU per agent-tick at 64 agents: at most this many times the 8-agent figure
+BUS_SCALE_TICKS_PER_S = 30.0  # 64 agents on 8 sites: the Robotarium's real time (33 ms a step)
+BUS_SCALE_AGENT_MIB = 60.0  # each agent process at most
 
 
 @benchmark("scale")
@@ -255,8 +259,43 @@ def bench_scale(quick: bool) -> dict:
             cases.append({"aggregation": aggregation, "robots": cfg.agents, "sites": cfg.sites,
                           "ms_per_tick": summary(times), "ratio_to_8": ratio, "goal_ratio": goal,
                           "met": None if goal is None else ratio <= goal})
-    return {"description": "train(Config(agents=N, sites=N/8)): ms per tick, and its ratio to 8 robots on 1 site",
-            "cases": cases}
+    return {"description": "train(Config(agents=N, sites=N/8)): ms per tick, and its ratio to 8 robots on 1 site; "
+                           "bus: `run --engine bus --sites N/8 --staleness 1`, CPU per agent-tick (the main-loop CPU of "
+                           "every world, coordinator and agent / agents / ticks; the router's is not counted), its "
+                           "ratio to 8 agents, ticks/s and agent memory",
+            "cases": cases, "bus_cases": _bus_scale(quick)}
+
+
+def _bus_scale(quick: bool) -> list[dict]:
+    """The bus side of `scale`: one run per size and mode, the sizes one after the other (a run of 64 processes
+    takes the 2 cores for minutes; the CPU figures are per agent-tick, which the machine's load moves little)."""
+    iterations, sizes = (100, BUS_SCALE_AGENTS[:2]) if quick else (500, BUS_SCALE_AGENTS)
+    cases = []
+    for aggregation in BUS_AGGREGATIONS:
+        base = None
+        for agents in sizes:
+            try:
+                run, peaks = bus_run(agents, aggregation, iterations, staleness=1, sites=agents // 8)
+            except RuntimeError as exc:  # a size this machine cannot run is a result too: said, not hidden
+                cases.append({"aggregation": aggregation, "agents": agents, "sites": agents // 8, "staleness": 1,
+                              "iterations": iterations, "error": str(exc)[:600]})
+                continue
+            cpu = cpu_ms_per_tick(run)
+            per_agent_tick = cpu["total"] / agents  # the world(s), the coordinator and the agents; not the router
+            base = per_agent_tick if base is None else base
+            agent_mib = [kb / 1024 for name, kb in peaks.items() if name.startswith("a") and name[1:].isdigit()]
+            case = {"aggregation": aggregation, "agents": agents, "sites": agents // 8, "staleness": 1,
+                    "iterations": iterations, "ticks_per_s": run["ticks_per_s"],
+                    "cpu_ms_per_agent_tick": round(per_agent_tick, 3), "cpu_ratio_to_8": round(per_agent_tick / base, 3),
+                    "cpu_ms_per_tick_by_role": cpu, "agent_mib_max": round(max(agent_mib), 1) if agent_mib else None,
+                    "deadline_misses": run.get("deadline_misses")}
+            if agents == 64:
+                case["goals"] = {
+                    "cpu_ratio_to_8": {"goal": BUS_SCALE_GOAL, "met": case["cpu_ratio_to_8"] <= BUS_SCALE_GOAL},
+                    "ticks_per_s": {"goal": BUS_SCALE_TICKS_PER_S, "met": run["ticks_per_s"] >= BUS_SCALE_TICKS_PER_S},
+                    "agent_mib_max": {"goal": BUS_SCALE_AGENT_MIB, "met": bool(agent_mib) and max(agent_mib) <= BUS_SCALE_AGENT_MIB}}
+            cases.append(case)
+    return cases
 
 
 # phase -> (module, class, method) timed around each call; inclusive times (step holds avoidance and observe)
@@ -326,7 +365,7 @@ MEMORY_POLL_S = 0.2
 
 
 def bus_run(agents: int, aggregation: str, iterations: int, seed: int = 0,
-            staleness: int = 0) -> tuple[dict, dict[str, int]]:
+            staleness: int = 0, sites: int = 1) -> tuple[dict, dict[str, int]]:
     """One `qrts-swarm run --engine bus` in a subprocess: (its summary.json, peak VmHWM in kB by node name
     (router, world, coordinator, a0, ...), sampled from /proc while it runs; VmHWM only grows)."""
     with tempfile.TemporaryDirectory(prefix="qrts-bench-") as tmp:
@@ -334,7 +373,7 @@ def bus_run(agents: int, aggregation: str, iterations: int, seed: int = 0,
         proc = subprocess.Popen([sys.executable, "-m", "qrts_swarm", "run", "--engine", "bus", "--quiet",
                                  "--agents", str(agents), "--episodes", "1", "--iterations", str(iterations),
                                  "--aggregation", aggregation, "--seed", str(seed), "--staleness", str(staleness),
-                                 "--out", str(out)],
+                                 "--sites", str(sites), "--out", str(out)],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         peaks: dict[str, int] = {}
         while proc.poll() is None:
@@ -377,7 +416,8 @@ def _children_hwm(parent: int) -> dict[str, int]:
         if int(fields.get("PPid", "0")) != parent or "VmHWM" not in fields or "qrts_swarm" not in args:
             continue
         role = args[args.index("qrts_swarm") + 1]
-        name = args[args.index("--id") + 1] if "--id" in args else role
+        name = args[args.index("--id") + 1] if "--id" in args else \
+            f"{role}-{args[args.index('--site') + 1]}" if "--site" in args else role
         found[name] = int(fields["VmHWM"].split()[0])
     return found
 
@@ -594,4 +634,15 @@ def format_report(report: dict) -> str:
                 s = case["ticks_per_s"]
                 lines.append(f"  agents={case['agents']}  {s['median']:8.0f} ticks/s [{s['min']:.0f}-{s['max']:.0f}]  "
                              f"{case['agent_iterations_per_s']['median']:8.0f} agent-iterations/s")
+        for case in result.get("bus_cases", []):  # scale's bus side
+            if "error" in case:
+                lines.append(f"  bus {case['aggregation']:>11} agents={case['agents']:>2} sites={case['sites']}  "
+                             f"did not run: {case['error'][:200]}")
+                continue
+            goals = "".join(f"  {name} goal {g['goal']}: {'met' if g['met'] else 'not met'}"
+                            for name, g in case.get("goals", {}).items())
+            lines.append(f"  bus {case['aggregation']:>11} agents={case['agents']:>2} sites={case['sites']}  "
+                         f"{case['cpu_ms_per_agent_tick']:6.2f} ms CPU per agent-tick ({case['cpu_ratio_to_8']:.2f}x "
+                         f"the 8-agent figure)  {case['ticks_per_s']:6.1f} ticks/s  agent <= {case['agent_mib_max']} MiB"
+                         + goals)
     return "\n".join(lines)
