@@ -404,8 +404,8 @@ class Faults(Control):
                     ended, event["end_seen_by"] = now, "process"
                 first = bisect.bisect_left(arrivals, (planned,))
                 seen = [arrivals[first][0]] if first < len(arrivals) else []
-                if pending.answered_at is not None:
-                    seen.append(max(planned, pending.answered_at))
+                if pending.answered_at is not None and pending.answered_at >= planned:
+                    seen.append(pending.answered_at)  # a reply before the planned end got through before the stop
                 if seen:  # traffic through the router: it ran by then at the latest
                     if ended is None or min(seen) < ended:
                         ended, event["end_seen_by"] = min(seen), "traffic"
