@@ -32,7 +32,8 @@ from qrts_swarm.nodes.run_summary import collect_tables, write_run
 from qrts_swarm.nodes.runtime import CHECKPOINT_EVERY
 from qrts_swarm.nodes.supervisor import Supervisor, role_of
 
-LEASE_MS_PER_PROCESS = 60  # a 73-process run (64 agents on 8 sites): 4.4 s
+LEASE_MS_PER_PROCESS = 60  # a 74-process run (64 agents on 8 sites, a coordinator, the router): 4.4 s
+LEASE_DEFAULT_UP_TO = 40  # processes: up to here the default lease (what the fault tests of 16 agents measure)
 # a previous run's folders and files in --out: its checkpoints must not be resumed
 STALE_FOLDERS = ("agents", "nodes", "logs", "world")
 STALE_FILES = ("world.json", "world.npz", "coordinator.npz", "coordinator.prev.npz", "summary.json")
@@ -107,7 +108,7 @@ def lease_ms(cfg: Config) -> int:
     """The Zenoh lease of every node of a run on this machine: the default, or longer for a large swarm, whose
     processes all share the cores (64 agents starting on 2 cores leave a process unscheduled for over a second)."""
     processes = cfg.agents + cfg.sites + (cfg.aggregation == "coordinator") + 1
-    return max(DEFAULT_LEASE_MS, LEASE_MS_PER_PROCESS * processes)
+    return DEFAULT_LEASE_MS if processes <= LEASE_DEFAULT_UP_TO else max(DEFAULT_LEASE_MS, LEASE_MS_PER_PROCESS * processes)
 
 
 def _follow(cfg: Config, children: Children, control: ControlServer, world_metrics: Inbox, progress: bool,

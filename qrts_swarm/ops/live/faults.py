@@ -219,6 +219,7 @@ class Faults(Control):
 
         before_rate = _rate_before(ticks, arrivals)
         events: list[dict[str, Any]] = []
+        daters: list[threading.Thread] = []  # router stops dated by their process (_date_by_process)
         turn: list[str] = []
         started, started_at = time.monotonic(), time.time()
         if not self.membership.ids("agent"):
@@ -263,6 +264,8 @@ class Faults(Control):
                     ended, seen = self._end_fault(event), True
                 event["ended_s"] = None if ended is None else round(ended - started, 3)
                 event["late_s"] = None if ended is None else round(ended - planned, 3)
+                if role == "router" and kind == "stop" and router[1] and event.get("end_seen_by") == "traffic":
+                    daters.append(_date_by_process(event, router[1], started, planned))
                 if ended is None or seen is None:  # only a router fault: not back, or no traffic through it
                     problems.append({"reason": "fault_failed", "node": victim,
                                      "detail": f"{kind} of {victim} at {event['at_s']} s: {event['error']}"})
@@ -271,6 +274,8 @@ class Faults(Control):
             self.heal()
         except OpsError as exc:
             problems.append({"reason": "fault_failed", "detail": f"the final heal: {exc}"})
+        for dater in daters:
+            dater.join(timeout=RESTART_TIMEOUT_S)
         chaos_s = time.monotonic() - started
         _wait(SETTLE_S, take_ticks)
         back_by = time.monotonic() + RESTART_TIMEOUT_S  # only a missing node or a silent tick stream waits this long
@@ -404,8 +409,8 @@ class Faults(Control):
                     ended, event["end_seen_by"] = now, "process"
                 first = bisect.bisect_left(arrivals, (planned,))
                 seen = [arrivals[first][0]] if first < len(arrivals) else []
-                if pending.answered_at is not None and pending.answered_at >= planned:
-                    seen.append(pending.answered_at)  # a reply before the planned end got through before the stop
+                if pending.answered_at is not None:
+                    seen.append(max(planned, pending.answered_at))
                 if seen:  # traffic through the router: it ran by then at the latest
                     if ended is None or min(seen) < ended:
                         ended, event["end_seen_by"] = min(seen), "traffic"
@@ -529,6 +534,25 @@ class PublishedRows:
 
 
 _RUNNING = ("R", "S", "D", "I")  # /proc states of a process that runs (or waits to)
+
+
+def _date_by_process(event: dict[str, Any], pid: int, started: float, planned: float) -> threading.Thread:
+    """A router stop whose end traffic dated (its stop's reply can get through before the stop takes hold, and
+    counts from the planned end): once its process on this host is seen running, that time is the end, if later.
+    A thread, so the chaos goes on as before meanwhile; it only rewrites the event's ended_s and late_s."""
+    def watch() -> None:
+        give_up = time.monotonic() + RESTART_TIMEOUT_S
+        while time.monotonic() < give_up:
+            if _process_state(pid) in _RUNNING:
+                now = time.monotonic()
+                if event["ended_s"] is not None and now - started > event["ended_s"]:
+                    event.update(ended_s=round(now - started, 3), late_s=round(now - planned, 3), end_seen_by="process")
+                return
+            time.sleep(0.005)
+
+    thread = threading.Thread(target=watch, name="qrts-router-end", daemon=True)
+    thread.start()
+    return thread
 
 
 def _process_state(pid: int) -> str | None:
