@@ -158,9 +158,39 @@ def test_a_partition_between_sites_cuts_every_pair_of_their_robots_and_no_other(
         assert bool(views.ticks[receiver, origin, 3 + origin] == 0) is heard, (receiver, origin)
 
 
+def test_a_delay_between_two_labs_holds_back_only_what_crosses_it():
+    """site_delay [0, 1] 3: a row of site 0 reaches site 1 three ticks on, and its own site at once; the coordinator
+    (-1) may sit in a site's lab (delay 0 to it) and be far from the other's."""
+    from qrts_swarm.core.links import COORDINATOR, LinkModel
+
+    links = LinkModel(LinkConfig(site_delay=({"sites": [0, 1], "delay": 3}, {"sites": [-1, 1], "delay": 2})),
+                      seed=0, sites=2)
+    assert links.lag_from(np.arange(4)[:, None], np.arange(4)).tolist() == [[0, 3, 0, 3], [3, 0, 3, 0]] * 2
+    assert links.delay_from(np.arange(4), COORDINATOR).tolist() == [0, 2, 0, 2] and links.lag == 3
+    assert not links.uniform_lag and LinkModel(LinkConfig(delay=2), seed=0, sites=2).uniform_lag
+    stale = LinkModel(LinkConfig(staleness=2, site_delay=({"sites": [0, 1], "delay": 3},)), seed=0, sites=2)
+    assert stale.lag_from(0, np.arange(2)).tolist() == [2, 3]  # a link's lag: its delay, or K if longer
+
+    cfg = Config(agents=4, sites=2, aggregation="p2p", links=LinkConfig(site_delay=({"sites": [0, 1], "delay": 3},)))
+    q = np.random.default_rng(0).normal(size=(4, 162, 3))
+    views = create_views(cfg.validate(), q.copy())
+    views.update(0, np.array([3, 4, 5, 6]), np.zeros((3, 4)))  # agent i changes state 3 + i at tick 0
+    assert views.ticks[2, 0, 3] == 0 and views.ticks[1, 0, 3] == -1  # site 0's a0 reached a2 (site 0), not a1
+    for tick in (1, 2):
+        views.update(tick, np.full(4, -1), np.zeros((3, 4)))
+        assert views.ticks[1, 0, 3] == -1
+    views.update(3, np.full(4, -1), np.zeros((3, 4)))
+    assert views.ticks[1, 0, 3] == 0 and views.ticks[0, 3, 6] == 0  # three ticks on, both ways
+    assert np.array_equal(views.view, [swarm_aggregate(held) for held in views.copies])  # eq. 3 kept exact
+
+
 @pytest.mark.parametrize("links, message", [
     ({"site_loss": ({"sites": [0, 2], "loss": 0.1},)}, "invalid links.site_loss"),
     ({"site_loss": ({"sites": [0, 1], "loss": 1.0},)}, "invalid links.site_loss"),
+    ({"site_delay": ({"sites": [0, 2], "delay": 1},)}, "invalid links.site_delay"),
+    ({"site_delay": ({"sites": [0, 1], "delay": 17},)}, "invalid links.site_delay"),
+    ({"site_delay": ({"sites": [-2, 1], "delay": 1},)}, "invalid links.site_delay"),
+    ({"site_delay": ({"sites": [0, 1], "loss": 0.1},)}, "invalid links.site_delay"),
     ({"site_partitions": ({"from": 0, "until": 5, "groups": [[0], [2]]},)}, "invalid links.site_partitions"),
 ])
 def test_links_between_sites_that_do_not_exist_are_one_line(links, message):

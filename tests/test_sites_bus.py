@@ -61,6 +61,19 @@ RUNS = {
         aggregation="coordinator", agents=4, sites=2, links=LinkConfig(staleness=1, loss=0.3)),
     "relay, 3 sites, 0.5 m range, delay 1": Config(
         aggregation="relay", agents=6, sites=3, links=LinkConfig(comm_range=0.5, delay=1, loss=0.1)),
+    # a delay per pair of sites: one tick delivers rows sent at several ticks
+    "coordinator in site 0's lab, site 1 two ticks away, 10 % loss": Config(
+        aggregation="coordinator", agents=4, sites=2, links=LinkConfig(loss=0.1, site_delay=(
+            {"sites": [-1, 1], "delay": 2},))),
+    "p2p, 2 sites three ticks apart, 20 % loss between them": Config(
+        aggregation="p2p", agents=4, sites=2, links=LinkConfig(site_delay=({"sites": [0, 1], "delay": 3},),
+                                                               site_loss=({"sites": [0, 1], "loss": 0.2},))),
+    "relay, 3 sites, site 2 two ticks from the others, 0.5 m range": Config(
+        aggregation="relay", agents=6, sites=3, links=LinkConfig(comm_range=0.5, loss=0.1, site_delay=(
+            {"sites": [0, 2], "delay": 2}, {"sites": [1, 2], "delay": 2}))),
+    "p2p, 2 sites, staleness 1, three ticks between them": Config(
+        aggregation="p2p", agents=4, sites=2, links=LinkConfig(staleness=1, site_delay=(
+            {"sites": [0, 1], "delay": 3},))),
 }
 
 

@@ -217,6 +217,17 @@ def test_the_run_fails_when_no_agent_is_left_a_killed_world_never_returns_or_not
             supervisor.watch(2)
             clock.sleep(0.15)
         assert supervisor.failure.startswith("the swarm has not ticked for") and "since tick 2" in supervisor.failure
+        assert supervisor.failure.endswith(f"see {children.logs / 'world.log'}")
+    finally:
+        for proc in children.procs.values():
+            proc.kill()
+
+    supervisor, children = supervised(tmp_path, {"world-0": SLEEP, "world-1": SLEEP, "a0": SLEEP})  # two sites
+    try:
+        for _ in range(4):
+            supervisor.watch(3)
+            clock.sleep(0.15)
+        assert supervisor.failure.endswith(f"see {children.logs / 'world-*.log'}")  # no world.log with sites
     finally:
         for proc in children.procs.values():
             proc.kill()

@@ -57,7 +57,13 @@ class Membership:
         liveliness = bus.session.liveliness()
         selector = keys.alive_all(self.run_id)
         self._subscriber = liveliness.declare_subscriber(selector, self._on_sample, history=True)
-        for reply in liveliness.get(selector, timeout=initial_timeout):
+        self._liveliness, self._selector = liveliness, selector
+        self.refresh(initial_timeout)
+
+    def refresh(self, timeout: float = 0.5) -> None:
+        """Ask for the live tokens again: with 70 processes starting on 2 cores a world's subscriber was seen to miss
+        some agents' tokens that other worlds had (docs/operations.md), and a `get` finds them."""
+        for reply in self._liveliness.get(self._selector, timeout=timeout):
             if reply.ok is not None:
                 self._apply(str(reply.ok.key_expr), joined=True, from_subscriber=False)
 

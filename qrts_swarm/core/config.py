@@ -133,8 +133,11 @@ class LinkConfig:
     # [from, until); nodes are agent indices, -1 the coordinator; a node in no group is alone
     partitions: tuple = ()
     # between sites (Config.sites; a site's agents are the indices i with i mod sites == s): {"sites": [a, b],
-    # "loss": p} loses messages between sites a and b (either way; a == b: inside site a) with p instead of `loss`
+    # "loss": p} loses messages between sites a and b (either way; a == b: inside site a; -1 the coordinator) with
+    # p instead of `loss`
     site_loss: tuple = ()
+    # {"sites": [a, b], "delay": d}: messages between sites a and b take d ticks instead of `delay` (as site_loss)
+    site_delay: tuple = ()
     # as `partitions`, with groups of sites ({"from", "until", "groups": [[0, 1], [2]]}; -1 the coordinator)
     site_partitions: tuple = ()
     churn_every: int = 0  # ticks; at each multiple, churn_fraction of the learners are replaced by new ones
@@ -211,8 +214,11 @@ class Config:
             (0.0 < self.links.churn_fraction <= 1.0, "links.churn_fraction", "a fraction in (0, 1]"),
             (all(_partition_ok(p) for p in self.links.partitions), "links.partitions",
              'a list of {"from": tick, "until": tick, "groups": [[node, ...], ...]} (nodes: agent indices, -1 the coordinator)'),
-            (all(_site_loss_ok(e, sites) for e in self.links.site_loss), "links.site_loss",
-             f'a list of {{"sites": [a, b], "loss": p}} (sites 0 to {sites - 1}, p in [0, 1))'),
+            (all(_site_link_ok(e, sites, "loss") for e in self.links.site_loss), "links.site_loss",
+             f'a list of {{"sites": [a, b], "loss": p}} (sites 0 to {sites - 1}, -1 the coordinator; p in [0, 1))'),
+            (all(_site_link_ok(e, sites, "delay") for e in self.links.site_delay), "links.site_delay",
+             f'a list of {{"sites": [a, b], "delay": d}} (sites 0 to {sites - 1}, -1 the coordinator; d an integer '
+             f'from 0 to {MAX_LAG} ticks)'),
             (all(_partition_ok(p, sites) for p in self.links.site_partitions), "links.site_partitions",
              f'a list of {{"from": tick, "until": tick, "groups": [[site, ...], ...]}} (sites 0 to {sites - 1}, '
              '-1 the coordinator)'),
@@ -249,12 +255,15 @@ def _partition_ok(cut: Any, nodes: int | None = None) -> bool:
         return False
 
 
-def _site_loss_ok(entry: Any, sites: int) -> bool:
+def _site_link_ok(entry: Any, sites: int, setting: str) -> bool:
+    """{"sites": [a, b], setting: value}: two sites (-1 the coordinator) and a loss in [0, 1) or a delay in ticks."""
     try:
-        pair, loss = entry["sites"], entry["loss"]
-        return (set(entry) == {"sites", "loss"} and len(pair) == 2
-                and all(isinstance(s, int) and 0 <= s < sites for s in pair)
-                and isinstance(loss, (int, float)) and 0.0 <= loss < 1.0)
+        pair, value = entry["sites"], entry[setting]
+        value_ok = (isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value < 1.0
+                    if setting == "loss" else isinstance(value, int) and not isinstance(value, bool)
+                    and 0 <= value <= MAX_LAG)
+        return (set(entry) == {"sites", setting} and len(pair) == 2 and value_ok
+                and all(isinstance(s, int) and not isinstance(s, bool) and -1 <= s < sites for s in pair))
     except (TypeError, KeyError):
         return False
 

@@ -2,7 +2,8 @@
 
     links = LinkModel(cfg.links, cfg.seed, cfg.sites)
     links.delivered(sender, receiver, "q_rows", tick)   # bool array, broadcast over the arguments
-    links.lag                                           # ticks between a row's send and its use
+    links.lag_from(sender, receiver)                    # ticks between a row's send and its use (array)
+    links.lag                                           # the longest of them, over every link
     links.replaced(tick, n_agents)                      # agent slots whose learner is replaced at this tick
     in_range(poses, comm_range, site)                   # (N, N) bool: who hears whom (p2p, relay)
 
@@ -61,13 +62,21 @@ class LinkModel:
 
     def __init__(self, links: LinkConfig, seed: int, sites: int = 1):
         self.cfg, self.seed, self.sites = links, seed, sites
-        self.lag = max(links.delay, links.staleness)  # a row of tick u is used from tick u + lag
         self.lossless = links.loss == 0 and not (links.partitions or links.site_loss or links.site_partitions)
-        # loss between the sender's and the receiver's sites; index `sites` is the coordinator's (no site)
-        self.loss_between = np.full((sites + 1, sites + 1), links.loss)
-        for entry in links.site_loss:
-            a, b = entry["sites"]
-            self.loss_between[a, b] = self.loss_between[b, a] = entry["loss"]
+        # loss and delay between the sender's and the receiver's sites; index `sites` (-1) is the coordinator's
+        self.loss_between = _between(sites, links.loss, links.site_loss, "loss", float)
+        self.delay_between = _between(sites, links.delay, links.site_delay, "delay", np.int64)
+        self.lag = max(int(self.delay_between.max()), links.staleness)  # no row waits longer than this
+        self.uniform_lag = bool((self.delay_between == links.delay).all())  # one lag for every link
+
+    def delay_from(self, sender, receiver) -> np.ndarray:
+        """Ticks a message takes from `sender` to `receiver` (node numbers; broadcast): the link's delay."""
+        return self.delay_between[self._site(sender, self.sites), self._site(receiver, self.sites)]
+
+    def lag_from(self, sender, receiver) -> np.ndarray:
+        """Ticks from a row's send by `sender` to its use by `receiver`: the delay, or the staleness K if longer
+        (a row of tick u is used from tick u + lag)."""
+        return np.maximum(self.delay_from(sender, receiver), self.cfg.staleness)
 
     def delivered(self, sender, receiver, kind: str, tick) -> np.ndarray:
         """True where the message of `kind` sent by `sender` at `tick` reaches `receiver` (node numbers)."""
@@ -108,3 +117,13 @@ class LinkModel:
         m = max(1, round(self.cfg.churn_fraction * n_agents))
         start = (tick // every - 1) * m
         return np.unique((start + np.arange(m)) % n_agents)
+
+
+def _between(sites: int, default, entries: tuple, setting: str, dtype) -> np.ndarray:
+    """(sites + 1, sites + 1): `default` on every link, each entry's value between its two sites (either way);
+    a site -1 (the coordinator) is index `sites`."""
+    table = np.full((sites + 1, sites + 1), default, dtype=dtype)
+    for entry in entries:
+        a, b = (sites if s == COORDINATOR else s for s in entry["sites"])
+        table[a, b] = table[b, a] = entry[setting]
+    return table

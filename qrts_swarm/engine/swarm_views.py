@@ -14,8 +14,9 @@ over those and its own. relay: p2p whose messages also carry the rows the sender
 previous tick and, in turn, the rows of one state (tick mod S) of every origin it holds, each tagged
 with its origin agent and origin tick: a receiver keeps, per origin and state, the newest row it has
 heard, so knowledge crosses agents out of each other's range and an old row never overwrites a newer one. independent: each agent's view is its own table (eq. 1).
-lag = max(links.delay, links.staleness); without loss, delay, staleness or range every agent's view
-is eq. 3 over all tables after this tick's updates, the paper's Q-RTS.
+A row sent at tick t is used at t + lag, lag = max(delay, staleness) of its link (links.site_delay: a delay per pair
+of sites, so one tick may deliver rows sent at several ticks, the oldest first); without loss, delay, staleness or
+range every agent's view is eq. 3 over all tables after this tick's updates, the paper's Q-RTS.
 """
 
 from __future__ import annotations
@@ -30,20 +31,21 @@ from qrts_swarm.core.qrts import refresh_swarm_rows, signed_extreme, swarm_aggre
 NONE = np.zeros(0, dtype=np.int64)
 
 
-class _Due:
-    """Messages in flight: pushed at their send tick, popped at send tick + lag."""
+class _InFlight:
+    """Messages in flight: pushed at their send tick, due at send tick + each lag its links have."""
 
-    def __init__(self, lag: int):
-        self.lag, self.sent = lag, {}
+    def __init__(self, lags):
+        self.lags, self.sent = sorted({int(lag) for lag in np.ravel(lags)}, reverse=True), {}  # the oldest due first
 
     def push(self, tick: int, message: tuple) -> None:
         self.sent[tick] = message
 
-    def pop(self, tick: int) -> tuple[int, tuple] | None:
-        """(send tick, message) of the message due at `tick`, or None."""
-        sent = tick - self.lag
-        message = self.sent.pop(sent, None)
-        return None if message is None else (sent, message)
+    def due(self, tick: int) -> list[tuple[int, int, tuple]]:
+        """(lag, send tick, message) of each message due at `tick` over a link of that lag, the oldest first; a
+        message is forgotten after its longest lag."""
+        due = [(lag, tick - lag, self.sent[tick - lag]) for lag in self.lags if tick - lag in self.sent]
+        self.sent.pop(tick - self.lags[0], None)
+        return due
 
 
 class CoordinatorViews:
@@ -52,8 +54,10 @@ class CoordinatorViews:
         self.heard = q_local.copy()  # the coordinator's copy of every agent's table
         self.q_swarm = swarm_aggregate(self.heard)  # the coordinator's Q_sw
         self.view = np.repeat(self.q_swarm[None], self.n, axis=0)  # agent j's copy of Q_sw
-        self.to_coordinator, self.to_agents = _Due(links.cfg.delay), _Due(links.lag)
         self.agents = np.arange(self.n)
+        self.delay_in = links.delay_from(self.agents, COORDINATOR)  # each agent's rows to the coordinator
+        self.lag_out = links.lag_from(COORDINATOR, self.agents)  # the coordinator's rows to each agent
+        self.to_coordinator, self.to_agents = _InFlight(self.delay_in), _InFlight(self.lag_out)
 
     def global_table(self) -> np.ndarray:
         """The coordinator's Q_sw: under loss or delay it is not eq. 3 over the final tables (the bus's is not either)."""
@@ -63,23 +67,23 @@ class CoordinatorViews:
         senders = (changed >= 0).nonzero()[0]
         rows = changed[senders]
         self.to_coordinator.push(tick, (senders, rows, self.q_local[senders, rows]))
-        due = self.to_coordinator.pop(tick)
-        folded = NONE
-        if due is not None:
-            sent, (senders, rows, values) = due
+        folded = []
+        for delay, sent, (senders, rows, values) in self.to_coordinator.due(tick):
+            keep = self.delay_in[senders] == delay  # a delay per site: only the senders of that delay
             if not self.links.lossless:
-                keep = self.links.delivered(senders, COORDINATOR, "q_rows", sent)
-                senders, rows, values = senders[keep], rows[keep], values[keep]
-            self.heard[senders, rows] = values
-            folded = np.unique(rows)
+                keep &= self.links.delivered(senders, COORDINATOR, "q_rows", sent)
+            self.heard[senders[keep], rows[keep]] = values[keep]
+            folded.append(rows[keep])
+        folded = np.unique(np.concatenate(folded)) if folded else NONE
+        if folded.size:
             refresh_swarm_rows(self.q_swarm, self.heard, folded)
         self.to_agents.push(tick, (folded, self.q_swarm[folded]))
-        due = self.to_agents.pop(tick)
-        if due is not None and due[1][0].size:
-            sent, (rows, values) = due
-            receivers = self.agents if self.links.lossless else \
-                self.agents[self.links.delivered(COORDINATOR, self.agents, "qsw_rows", sent)]
-            self.view[receivers[:, None], rows] = values
+        for lag, sent, (rows, values) in self.to_agents.due(tick):
+            if rows.size:
+                receivers = self.agents[self.lag_out == lag]
+                if not self.links.lossless:
+                    receivers = receivers[self.links.delivered(COORDINATOR, receivers, "qsw_rows", sent)]
+                self.view[receivers[:, None], rows] = values
 
 
 class PeerViews:
@@ -98,7 +102,10 @@ class PeerViews:
         self.n_high = (self.copies == self.high[:, None]).sum(axis=1)
         self.n_low = (self.copies == self.low[:, None]).sum(axis=1)
         self.view = signed_extreme(self.high, self.low)
-        self.in_flight = _Due(links.lag)
+        agents = np.arange(self.n)
+        lags = links.lag_from(agents[:, None], agents[None, :])  # (sender, receiver)
+        self.in_flight = _InFlight(lags)
+        self.lag_of = None if len(self.in_flight.lags) == 1 else lags  # one lag: every link carries every row
         self.forward = (NONE, NONE, NONE)  # (holder, origin, state) accepted at the last delivery (relay)
         self.everyone = np.ones((self.n, self.n), dtype=bool)  # unlimited range: one matrix for the whole run
 
@@ -126,16 +133,24 @@ class PeerViews:
         self.ticks[senders, senders, rows] = tick
         reach = self.everyone if self.comm_range <= 0 else in_range(poses, self.comm_range, self.site)
         self.in_flight.push(tick, (self._message_rows(tick, senders, rows), reach))
-        due = self.in_flight.pop(tick)
-        accepted = (NONE, NONE, NONE)
-        if due is not None:
-            accepted, old, new = self._deliver(*due)
-            touched.append((accepted[0], accepted[2], old, new))
+        accepted = []
+        for lag, sent, (message, reach) in self.in_flight.due(tick):
+            if self.lag_of is not None:  # a delay per pair of sites: the links of this lag carry this message
+                reach = reach & (self.lag_of == lag)
+            applied, old, new = self._deliver(sent, (message, reach))
+            accepted.append(applied)
+            touched.append((applied[0], applied[2], old, new))
+            self._fold_all(touched)  # one change per (holder, origin, state) at a time: a later message may repeat one
+            touched = []
+        self._fold_all(touched)
         if self.relay:
-            self.forward = accepted
-        holder, state, old, new = (np.concatenate(parts) for parts in zip(*touched))
-        if holder.size:
-            self._fold(holder, state, old, new)
+            self.forward = tuple(np.concatenate(parts) for parts in zip(*accepted)) if accepted else (NONE, NONE, NONE)
+
+    def _fold_all(self, touched: list[tuple]) -> None:
+        if touched:
+            holder, state, old, new = (np.concatenate(parts) for parts in zip(*touched))
+            if holder.size:
+                self._fold(holder, state, old, new)
 
     def _fold(self, holder: np.ndarray, state: np.ndarray, old: np.ndarray, new: np.ndarray) -> None:
         """Eq. 3 again on the rows whose copies changed from `old` to `new` (K, 3) at (holder, state), one change per

@@ -85,7 +85,8 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
         log.info("%s: started from %s (tick %d), aggregation %s", agent_id, source, table_tick, cfg.aggregation)
         act_key = keys.act(run_id, agent_id)
         bus.publisher(act_key)
-        lockstep = Lockstep(box, membership, node.stop, deadline_s, world_starts, name=agent_id, lag=share.lag)
+        lockstep = Lockstep(box, membership, node.stop, deadline_s, world_starts, name=agent_id, lag=share.lag,
+                            lag_of=share.lag_of)
         slot = agent_index(agent_id)
         metrics = _Metrics(node, cfg, learners, share, lockstep, table_tick)
         episode = None

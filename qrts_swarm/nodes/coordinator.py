@@ -3,7 +3,7 @@
     qrts-swarm coordinator --run R --out DIR --config DIR/run.json --connect tcp/127.0.0.1:PORT
 
 Tick t: wait at the barrier for `q_rows` t - delay from every live agent listed in `tick` t - delay whose
-message the link model delivers (core/links.py; a dropped one is ignored and never waited for), recompute
+message the link model delivers (the delay of its link: `links.site_delay` gives each site its own) (core/links.py; a dropped one is ignored and never waited for), recompute
 the changed Q_sw rows, publish `qsw_rows` t (always one message: the agents' barrier). A
 departed agent's rows stay in Q_sw; late rows still count, folded into the next tick's refresh; the
 whole tables of agents whose rows were missed are fetched again at most once per RESYNC_EVERY_S.
@@ -64,7 +64,12 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
 
         row_ticks: dict[str, np.ndarray] = {}  # agent -> the tick of each row held (-1: a whole table's)
         links = LinkModel(cfg.links, cfg.seed, cfg.sites)
-        delay = cfg.links.delay
+        site_delays = links.delay_from(np.arange(cfg.sites), COORDINATOR)  # each site's rows to the coordinator
+        delays = sorted(set(site_delays.tolist()))
+        delay = delays[-1]
+
+        def delay_of(agent: str) -> int:
+            return int(site_delays[agent_index(agent) % cfg.sites])
         heard: dict[int, dict[str, bool]] = {}  # tick -> whether each listed agent's rows of it get through (a memo)
 
         def delivered(agent: str, tick: int) -> bool:
@@ -96,7 +101,8 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             swarm.set_rows(agent, states, rows["values"][newer])
             return True
 
-        lockstep = Lockstep(box, membership, node.stop, deadline_s, world_starts, name="coordinator", lag=delay)
+        lockstep = Lockstep(box, membership, node.stop, deadline_s, world_starts, name="coordinator", lag=delay,
+                            lag_of=delay_of if len(delays) > 1 else None)
         last_resync = time.monotonic()
         grace = STALE_GRACE_S if cfg.links.staleness else None
         listed: dict[int, list[str]] = {}  # tick -> its members, for the rows of tick - delay
@@ -125,13 +131,13 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             hear(t, listed[t])
             listed.pop(t - delay - 1, None)
             heard.pop(t - delay - 1, None)  # a pure function's memo: a later row of that tick is asked singly
-            sent = t - delay
-            waiting = {a for a in listed.get(sent, []) if delivered(a, sent)}
-            _start_tick(bus, swarm, lockstep, message, apply, sent, waiting, restored if first_tick else None, row_ticks)
+            waiting = {a for d in delays for a in listed.get(t - d, [])
+                       if (len(delays) == 1 or delay_of(a) == d) and delivered(a, t - d)}
+            _start_tick(bus, swarm, lockstep, message, apply, waiting, restored if first_tick else None, row_ticks)
             first_tick = False
-            # slack 1 + delay: agents that do not decide at t act before our rows, so tick t + 1 may come first;
+            # slack 1: agents that do not decide at t act before our rows, so tick t + 1 may come first;
             # with staleness the agents do not wait for these rows, so a lost row is not waited for long either
-            lockstep.wait(sent, waiting, "agent", apply, slack=1 + delay, grace_s=grace)
+            lockstep.wait(t, waiting, "agent", apply, slack=1, grace_s=grace)
             with swarm.lock:
                 changed = swarm.refresh()
                 folded["tick"] = t + 1
@@ -189,16 +195,16 @@ def _from_checkpoint(bus: Bus, swarm: MemberTables, out: Path | None) -> dict[st
     return sources
 
 
-def _start_tick(bus: Bus, swarm: MemberTables, lockstep: Lockstep, message: dict, apply, sent: int,
+def _start_tick(bus: Bus, swarm: MemberTables, lockstep: Lockstep, message: dict, apply,
                 waiting: set[str], restored: dict[str, list[str]] | None, row_ticks: dict[str, np.ndarray]) -> None:
-    """Tick t begins: every listed agent is a member, the rows kept for tick `sent` (t - delay) are in (ticking
+    """Tick t begins: every listed agent is a member, the rows kept that are due at t (of t - delay) are in (ticking
     their senders off `waiting`); a member this process holds no table of (every member, on the first tick:
     `restored` is given then) is adopted whole."""
     t, members = message["tick"], message.get("swarm", message["agents"])
     newcomers = [a for a in members if restored is not None or a not in swarm.index]
     for agent in members:
         swarm.add(agent)
-    lockstep.apply_kept(sent, apply, waiting)
+    lockstep.apply_kept(t, apply, waiting)
     if t > 0 and newcomers:  # after the kept rows: a member's own table is newer than any row of it
         answered = _adopt(bus, swarm, newcomers, row_ticks)  # mid-run: a (re)started coordinator or a late member
         if restored is not None:

@@ -1,8 +1,8 @@
 """The lockstep barrier every node waits at: one object over an inbox, the membership and a deadline.
 
     lockstep = Lockstep(box, membership, node.stop, deadline_s, world_starts, lag=0)
-    message = lockstep.next_tick(apply)                 # agents, coordinator: the next `tick`, in order
-    lockstep.barrier(t - lag, waiting, "agent", apply)   # every live sender's message of tick t - lag
+    message = lockstep.next_tick(apply)              # agents, coordinator: the next `tick`, in order
+    lockstep.barrier(t, waiting, "agent", apply)     # every live sender's message due at tick t
 
 What a barrier waits for: every live sender's message of tick t (a sender whose token vanished is
 no longer waited for), or the deadline (the silent senders are counted in `missed` and kept in
@@ -11,7 +11,8 @@ realtime clock), or the node's stop. Messages of ticks not reached yet are kept 
 when their tick comes (at most one per kind, sender and tick, and no further than `keep_ahead` ticks
 ahead: a flood of future or duplicate messages is dropped and counted in `dropped`, so memory stays
 bounded); messages of older ticks are applied at once and counted in `late`. With `lag` L (the link
-model's delay or staleness) a message of tick u is used at tick u + L, so it is kept until then.
+model's delay or staleness) a message of tick u is due at tick u + L: kept until then, and the barrier of
+tick t waits for the messages due at t (`lag_of(sender)`: L per sender, for a delay per pair of sites).
 `apply(message, on_time)` returns False for a message it refused (counted by the bus), which then
 ticks nobody off; `on_time` is True for the first message of tick t from a sender still waited for.
 """
@@ -63,9 +64,9 @@ class Lockstep:
 
     def __init__(self, box: Inbox, membership: Membership, stop: threading.Event, deadline_s: float,
                  world_starts: WorldStarts | None = None, name: str = "node", keep_ahead: int = KEEP_AHEAD,
-                 lag: int = 0):
+                 lag: int = 0, lag_of: Callable[[str], int] | None = None):
         self.box, self.membership, self.stop, self.deadline_s = box, membership, stop, deadline_s
-        self.name, self.keep_ahead, self.lag = name, keep_ahead + lag, lag
+        self.name, self.keep_ahead, self.lag, self.lag_of = name, keep_ahead, lag, lag_of  # lag: lag_of's longest
         self.current = -1  # the newest tick handed out by next_tick
         self.kept: dict[tuple, Message] = {}  # messages of ticks not reached yet, by (kind, sender, tick)
         self.dropped = 0  # messages too far ahead, or duplicates of a kept one
@@ -106,12 +107,16 @@ class Lockstep:
         self.current = message["tick"]
         return message
 
+    def due(self, message: Message) -> int:
+        """The tick whose barrier uses a row message: its tick plus its sender's lag."""
+        return message["tick"] + (self.lag if self.lag_of is None else self.lag_of(sender(message)))
+
     def hold(self, messages: list[Message], apply: Apply) -> None:
         """Row messages carried inside the tick just handed out (staleness >= 1): each waits for its turn
         (its tick + lag) like a message that came on its own, or, if that turn has passed, is applied now."""
         for message in messages:
-            if message["tick"] >= self.current - self.lag:
-                self._keep(message, self.current - self.lag)
+            if self.due(message) >= self.current:
+                self._keep(message, self.current)
             else:
                 apply(message, False)
 
@@ -122,32 +127,33 @@ class Lockstep:
         return self._missing(waiting) if waiting else waiting
 
     def _take(self, message: Message, apply: Apply) -> None:
-        if message["tick"] > self.current - self.lag:
-            self._keep(message, self.current - self.lag)
+        if self.due(message) > self.current:
+            self._keep(message, self.current)
         else:  # after its tick's barrier: still applied (an agent's own rows come back here too)
             apply(message, False)
 
     def _keep(self, message: Message, tick: int) -> None:
-        """Keep a message of a tick not reached; before the first tick (a late joiner) any tick is kept."""
+        """Keep a message not due yet at the barrier of `tick`; before the first tick past the lag (a late joiner) any
+        tick is kept."""
         key = (message["kind"], sender(message), message["tick"])
-        too_far = tick >= 0 and message["tick"] > tick + self.keep_ahead
+        too_far = tick - self.lag >= 0 and message["tick"] > tick + self.keep_ahead
         if too_far or key in self.kept or len(self.kept) >= MAX_KEPT:
             self.dropped += 1
             return
         self.kept[key] = message
 
     def _later(self, tick: int) -> set[str]:
-        """The senders of a kept message newer than `tick`: one publisher's messages arrive in order, so a sender
+        """The senders of a kept message due after `tick`: one publisher's messages arrive in order, so a sender
         awaited at `tick` with a later one kept lost the awaited one (the staleness barrier stops waiting for it)."""
-        return {sender(m) for (_, _, t), m in self.kept.items() if t > tick}
+        return {sender(m) for m in self.kept.values() if self.due(m) > tick}
 
     def apply_kept(self, upto: int, apply: Apply, waiting: set[str] | None = None) -> None:
-        """Apply the kept messages of ticks <= `upto` in arrival order; those of tick `upto` tick their sender
+        """Apply the kept messages due at ticks <= `upto` in arrival order; those due at `upto` tick their sender
         off `waiting`."""
-        due = [key for key, message in self.kept.items() if message["tick"] <= upto]
+        due = [key for key, message in self.kept.items() if self.due(message) <= upto]
         for key in due:
             message = self.kept.pop(key)
-            on_time = waiting is not None and message["tick"] == upto and sender(message) in waiting
+            on_time = waiting is not None and self.due(message) == upto and sender(message) in waiting
             if apply(message, on_time) and on_time:
                 waiting.discard(sender(message))
 
@@ -159,7 +165,7 @@ class Lockstep:
 
     def wait(self, tick: int, waiting: set[str], role: str, apply: Apply, *, slack: int = 0,
              until: float | None = None, grace_s: float | None = None) -> set[str]:
-        """Wait for a message of `tick` from every sender in `waiting` that is alive in `role` (see the module
+        """Wait for a message due at `tick` from every sender in `waiting` that is alive in `role` (see the module
         docstring); `slack` = how many ticks ahead the world may be (1: this node's own answer is out);
         `grace_s` replaces the deadline, and the wait also ends once every awaited sender's later message is in
         (staleness: a row already K ticks old is not waited for long)."""
@@ -191,7 +197,7 @@ class Lockstep:
 
     def _kept_later(self, message: Message, tick: int) -> bool:
         """Whether `message`, just taken at the barrier of `tick`, is a row message of a later tick now kept."""
-        return message["kind"] != "tick" and message["tick"] > tick and \
+        return message["kind"] != "tick" and self.due(message) > tick and \
             self.kept.get((message["kind"], sender(message), message["tick"])) is message
 
     def _moved_on(self, message: Message, tick: int, waiting: set[str], apply: Apply, slack: int) -> bool:
@@ -201,14 +207,15 @@ class Lockstep:
                 self.next = message
                 return message["tick"] > tick + slack
             return False
-        if message["tick"] > tick:
+        due = self.due(message)
+        if due > tick:
             self._keep(message, tick)
             return False
-        on_time = message["tick"] == tick and sender(message) in waiting
+        on_time = due == tick and sender(message) in waiting
         if apply(message, on_time):
             if on_time:
                 waiting.discard(sender(message))
-            elif message["tick"] < tick:
+            elif due < tick:
                 self.late += 1
         return False
 

@@ -14,7 +14,8 @@ also forward rows of other agents' tables, each with its origin and the world st
 it at (the newest per origin and state is kept: a later start of the world, then a later tick, since a
 restarted world replays tick numbers). independent: Q' = Q_i, plain Q-learning, nothing to wait for.
 The link model (core/links.py) is the in-process engine's (engine/swarm_views.py): a row message it
-drops is ignored when it arrives and never waited for, and rows of tick u are used at tick u + lag.
+drops is ignored when it arrives and never waited for, and rows of tick u are used at tick u + lag, the lag of
+their link (`links.site_delay`: one per pair of sites).
 With links.staleness K > 0 the rows of tick t come carried inside the world's tick t + 1 (`carries_rows`:
 no delivery per row message and agent; those the tick cannot hold come on `carry` just before it, through the
 same subscription); a row the world did not have then is decided without, applied when
@@ -59,6 +60,7 @@ class _Share:
         self.bus, self.agent_id, self.q_own = bus, agent_id, q_own
         self.links, self.me = LinkModel(cfg.links, cfg.seed, cfg.sites), agent_index(agent_id)
         self.lag, self.staleness, self.carried = self.links.lag, cfg.links.staleness, carries_rows(cfg)
+        self.lag_of = None  # the Lockstep's lag per sender, where this agent's links differ in lag
         self.rows_key = keys.q_rows(bus.run_id, agent_id)
         bus.publisher(self.rows_key)
         self.resyncs = self.skipped = 0
@@ -81,7 +83,7 @@ class _Share:
 
     def begin(self, message: dict[str, Any], lockstep: Lockstep) -> None:
         self.start = message.get("start", 0)
-        lockstep.apply_kept(message["tick"] - 1 - self.lag, self.apply)
+        lockstep.apply_kept(message["tick"] - 1, self.apply)
 
     def apply(self, message: dict[str, Any], on_time: bool) -> bool:
         return True
@@ -90,14 +92,12 @@ class _Share:
         pass
 
     def _barrier(self, lockstep: Lockstep, tick: int, waiting: set[str], role: str, acted: bool) -> None:
-        """Wait for the rows of tick - lag from `waiting` (the senders whose message the link model delivers)."""
-        sent = tick - self.lag
-        if sent < 0:
-            return
+        """Wait for the rows due at `tick` from `waiting` (the senders whose message of tick - lag the link model
+        delivers)."""
         if self.carried:  # what the world's ticks carried is all there is
-            missing = lockstep.settle(sent, waiting, self.apply)
+            missing = lockstep.settle(tick, waiting, self.apply)
         else:
-            missing = lockstep.barrier(sent, waiting, role, self.apply, slack=self.lag + int(acted),
+            missing = lockstep.barrier(tick, waiting, role, self.apply, slack=int(acted),
                                        grace_s=STALE_GRACE_S if self.staleness else None)
         if missing and self.staleness:
             self.skipped += len(missing)
@@ -112,6 +112,7 @@ class CoordinatorShare(_Share):
 
     def __init__(self, cfg: Config, bus: Bus, agent_id: str, q_own: np.ndarray, q_swarm: np.ndarray | None):
         super().__init__(cfg, bus, agent_id, q_own)
+        self.lag = int(self.links.lag_from(COORDINATOR, self.me))  # its one link: from the coordinator
         self.view = np.array(q_swarm if q_swarm is not None else q_own)
 
     def _delivered(self, tick: int) -> bool:
@@ -125,7 +126,7 @@ class CoordinatorShare(_Share):
 
     def wait_rows(self, lockstep: Lockstep, tick: int, acted: bool) -> None:
         sent = tick - self.lag
-        heard = self.links.lossless or self._delivered(sent)
+        heard = sent >= 0 and (self.links.lossless or self._delivered(sent))
         self._barrier(lockstep, tick, {keys.COORDINATOR_ID} if heard else set(), "coordinator", acted)
 
     def _resync(self, lockstep: Lockstep) -> None:
@@ -165,6 +166,15 @@ class PeerShare(_Share):
         self.at_tick: dict[int, _TickPeers] = {}
         self.accepted: dict[tuple[int, int], None] = {}  # (member index, state) applied since the last send (relay)
         self.world_restarts = 0
+        # the lag of each site's rows to this agent (a delay per pair of sites); one lag: every peer's
+        self.site_lags = self.links.lag_from(np.arange(cfg.sites), self.me)
+        self.lags = sorted(set(self.site_lags.tolist()))
+        self.lag = self.lags[-1]
+        if len(self.lags) > 1:
+            self.lag_of = self._lag_of
+
+    def _lag_of(self, sender: str) -> int:
+        return int(self.site_lags[agent_index(sender) % len(self.site_lags)])
 
     def begin(self, message: dict[str, Any], lockstep: Lockstep) -> None:
         if lockstep.restarts != self.world_restarts:  # ticks replay from the world's snapshot: the members seen
@@ -269,9 +279,12 @@ class PeerShare(_Share):
                      relay_starts=stamps // TICK_SPAN, relay_ticks=stamps % TICK_SPAN)
 
     def wait_rows(self, lockstep: Lockstep, tick: int, acted: bool) -> None:
-        peers = self.at_tick.get(tick - self.lag)
-        members = peers.members if peers is not None else []
-        waiting = {peer for peer in members if peer != self.agent_id and self._heard(peer, tick - self.lag)}
+        waiting = set()
+        for lag in self.lags:  # the members of tick - lag whose rows come with that lag
+            peers = self.at_tick.get(tick - lag)
+            members = peers.members if peers is not None else []
+            waiting |= {peer for peer in members if peer != self.agent_id and self._heard(peer, tick - lag)
+                        and (self.lag_of is None or self.lag_of(peer) == lag)}
         self._barrier(lockstep, tick, waiting, "agent", acted)
         self.swarm.refresh()
 

@@ -134,7 +134,7 @@ class Supervisor:
         running = sorted(n for n in self.children.procs if self.children.running(n))
         if stalled > STALL_FAIL_S:
             self._fail(f"the swarm has not ticked for {stalled:.0f} s (since tick {self.tick}; running: "
-                       f"{', '.join(running)}); see {self._log('world')}")
+                       f"{', '.join(running)}); see {self._world_logs()}")
         elif now - self._warned_at >= STALL_WARN_S:
             self._warned_at = now
             log.warning("no new tick for %.0f s (tick %d); running: %s", stalled, self.tick, ", ".join(running))
@@ -184,6 +184,12 @@ class Supervisor:
 
     def _log(self, name: str) -> Path:
         return self.children.logs / f"{name}.log"
+
+    def _world_logs(self) -> str:
+        """The world's log, or with sites every site's world's (world-<s>.log)."""
+        worlds = sorted(n for n in self.children.procs if role_of(n) == "world")
+        return str(self._log(worlds[0] if worlds else "world")) if len(worlds) <= 1 else \
+            str(self.children.logs / "world-*.log")
 
     def report(self) -> dict[str, Any]:
         """summary.json's supervision fields."""

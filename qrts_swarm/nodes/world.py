@@ -53,6 +53,7 @@ log = logging.getLogger("qrts_swarm.nodes.world")
 REALTIME_HZ = 30.0
 SETTLE_S = 0.3  # declarations travel in ms; this margin makes "token seen" imply "subscribers known"
 START_TIMEOUT_S = 60.0
+REFRESH_S = 5.0  # while waiting to start, how often the live tokens are asked for again
 SNAPSHOT_EVERY = 500
 CARRY_BUDGET = MAX_PAYLOAD_BYTES // 2  # bytes of row messages one tick carries at most (the rest: on `carry`)
 
@@ -275,9 +276,16 @@ def _wait_to_start(cfg: Config, membership: Membership, node: NodeRuntime, timeo
         + ([("world", cfg.sites)] if cfg.sites > 1 and not resuming else [])
     for role, count in needed:
         deadline, present = time.monotonic() + timeout, len(membership.ids(role))
+        refresh_at = time.monotonic() + REFRESH_S
         while not membership.wait_for(role, count, timeout=0.2):
             if node.stop.is_set():
                 return False
+            if time.monotonic() > refresh_at:  # a token the subscriber missed is found by asking
+                before = len(membership.ids(role))
+                membership.refresh()
+                if len(membership.ids(role)) > before:
+                    log.info("world: asked again, %d more %s(s) found", len(membership.ids(role)) - before, role)
+                refresh_at = time.monotonic() + REFRESH_S
             if len(membership.ids(role)) > present:  # still joining: the wait goes on
                 deadline, present = time.monotonic() + timeout, len(membership.ids(role))
             elif time.monotonic() > deadline:  # an error exit, so the launcher reports it (not a finished run)

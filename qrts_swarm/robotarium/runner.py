@@ -17,7 +17,6 @@ from __future__ import annotations
 import importlib
 import importlib.abc
 import importlib.util
-import json
 import random
 import runpy
 import sys

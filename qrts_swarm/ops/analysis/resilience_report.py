@@ -174,7 +174,7 @@ def render(results: dict[str, Any], figures: dict[str, str]) -> str:
         f"{results['loss30']['srp_gap_points']:+.2f} points | {_verdict(results['loss30']['srp_gap_points'], 2.0, False)} |",
         f"| ... and converges within 1.25x of its iterations | {results['loss30']['convergence_ratio']}x | "
         f"{_verdict(results['loss30']['convergence_ratio'], 1.25, False)} |",
-        f"| the relay converges at least 1.6x faster than p2p at the shortest range where both converge | "
+        "| the relay converges at least 1.6x faster than p2p at the shortest range where both converge | "
         + ("neither converges at any range" if results['relay_range_m'] is None else
            f"{results['relay_speedup']}x at {results['relay_range_m']} m (0 = unlimited)") + " | "
         f"{_verdict(results['relay_speedup'], 1.6, True)} |",

@@ -61,7 +61,7 @@ def _fig9_peak(results: dict[str, Any], arm: str, n: str) -> list[float]:
 
 
 def render_study(results: dict[str, Any], figures: str, paper_run: dict[str, Any] | None = None) -> str:
-    arms, paper, protocol = results["arms"], results["paper"], results["protocol"]
+    protocol = results["protocol"]
     repro = results["reproduction_arm"]
     seeds = len(protocol["seeds"])
     iterations = protocol["episodes"] * protocol["iterations"]
