@@ -256,6 +256,25 @@ def test_membership_notices_a_killed_or_hung_child(endpoint, sig, limit_s):
             child.wait(timeout=5)
 
 
+def test_a_token_the_subscriber_said_gone_is_found_again_by_asking_and_a_stale_reply_changes_nothing(pair):
+    """Membership.refresh: with 70 processes starting, a world's liveliness subscriber was seen to miss live agents'
+    tokens or to say them gone; a `get` sent after that finds them (the run's worlds ask every 5 s while waiting)."""
+    world, agent = pair  # a0's token is alive
+    members = Membership(world)
+    assert members.wait_for("agent", 1, timeout=3.0)
+    key = keys.alive(RUN, "agent", "a0")
+    members._apply(key, joined=False)  # the subscriber's word (the sample Zenoh delivered wrongly, made by hand)
+    assert members.ids("agent") == []
+    asked = members._events
+    members._apply(key, joined=True)
+    members._apply(key, joined=False)  # a reply to a get sent before these samples is older than they are
+    members._apply(key, joined=True, asked=asked)
+    assert members.ids("agent") == []
+    members.refresh(timeout=2.0)  # a real get through Zenoh, after every sample: it is newer
+    assert members.ids("agent") == ["a0"]
+    assert [m.left is None for m in members.history() if m.node_id == "a0"] == [False, False, True]
+
+
 def test_router_routes_between_two_clients():
     port = free_port()
     router_endpoint = loopback_endpoint(port)

@@ -52,7 +52,8 @@ class Membership:
         self._cond = threading.Condition()
         self._members: dict[tuple[str, str], Member] = {}  # latest record per (role, id)
         self._history: list[Member] = []  # every record, including the ones that left
-        self._seen_live: set[tuple[str, str]] = set()  # touched by the subscriber: newer than any get reply
+        self._events = 0  # the subscriber's samples so far
+        self._touched: dict[tuple[str, str], int] = {}  # each member's last sample from the subscriber (its number)
         self._ids: dict[str, list[str]] = {}  # role -> its live ids, sorted; rebuilt after a change, not per call
         liveliness = bus.session.liveliness()
         selector = keys.alive_all(self.run_id)
@@ -62,10 +63,13 @@ class Membership:
 
     def refresh(self, timeout: float = 0.5) -> None:
         """Ask for the live tokens again: with 70 processes starting on 2 cores a world's subscriber was seen to miss
-        some agents' tokens that other worlds had (docs/operations.md), and a `get` finds them."""
+        some agents' tokens that other worlds had, or to say them gone (docs/operations.md), and a `get` finds them.
+        A reply counts unless the subscriber told of that member after the get was sent (then it is newer)."""
+        with self._cond:
+            asked = self._events
         for reply in self._liveliness.get(self._selector, timeout=timeout):
             if reply.ok is not None:
-                self._apply(str(reply.ok.key_expr), joined=True, from_subscriber=False)
+                self._apply(str(reply.ok.key_expr), joined=True, asked=asked)
 
     def current(self, role: str | None = None) -> list[Member]:
         """Members whose token is alive now (of `role`, or all), sorted by role then id."""
@@ -113,9 +117,10 @@ class Membership:
         self._subscriber.undeclare()
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        self._apply(str(sample.key_expr), joined=sample.kind == zenoh.SampleKind.PUT, from_subscriber=True)
+        self._apply(str(sample.key_expr), joined=sample.kind == zenoh.SampleKind.PUT)
 
-    def _apply(self, key: str, *, joined: bool, from_subscriber: bool) -> None:
+    def _apply(self, key: str, *, joined: bool, asked: int | None = None) -> None:
+        """A sample of the subscriber (asked None) or a reply to a get sent after its `asked` samples."""
         try:
             parsed = keys.parse(key)
         except keys.BadKey:
@@ -125,10 +130,11 @@ class Membership:
         ident = (parsed.role, parsed.node_id)
         now = time.time()
         with self._cond:
-            if not from_subscriber and ident in self._seen_live:
-                return  # a get reply older than what the subscriber already told us
-            if from_subscriber:
-                self._seen_live.add(ident)
+            if asked is not None and self._touched.get(ident, 0) > asked:
+                return  # a get reply older than what the subscriber told us since the get went out
+            if asked is None:
+                self._events += 1
+                self._touched[ident] = self._events
             member = self._members.get(ident)
             if joined and (member is None or not member.alive):
                 member = Member(parsed.role, parsed.node_id, joined=now)

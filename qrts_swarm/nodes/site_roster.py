@@ -14,7 +14,9 @@ site's tick carries every agent's (the coordinator's `qsw_rows` each world takes
 
 A world behind the others (started again after a crash, or continued after a stop) jumps to the newest tick another
 live world's roster names (`ahead`): its robots stood still meanwhile, and the others never wait for a tick it would
-replay. A world that hears no other one (every world starting again) goes on from its own snapshot's tick.
+replay. A world that hears no other one (every world starting again) goes on from its own snapshot's tick. At a
+fresh run's first tick the worlds wait for each other's first roster as long as for their agents (`first_wait_s`):
+with 64 agents on 2 cores one world may be ready a minute before another, and none starts ahead.
 """
 
 from __future__ import annotations
@@ -47,6 +49,8 @@ class SiteRosters:
         self.name = keys.world_id(site, cfg.sites)
         self.lockstep = Lockstep(box, membership, stop, deadline_s, name=self.name)
         self.linked: set[str] | None = None  # the other worlds in lockstep with this one at the last tick
+        # a fresh run's first exchange waits this long (not the deadline): a world may still be waiting for its agents
+        self.first_wait_s: float | None = None
 
     def _from_key(self, key: str, message: dict, box: Inbox) -> None:
         """A roster counts only on its own site's key, and never this world's own (it comes back to it too)."""
@@ -83,7 +87,8 @@ class SiteRosters:
         if linked != self.linked:  # a site's world left, was cut off, or is back: said once, with the tick
             log.info("%s: at tick %d in lockstep with %s", self.name, tick, ", ".join(sorted(linked)) or "no other site")
             self.linked = linked
-        self.lockstep.barrier(tick, set(linked), "world", take)
+        wait_s, self.first_wait_s = self.first_wait_s, None
+        self.lockstep.barrier(tick, set(linked), "world", take, grace_s=wait_s)
         return sorted(swarm, key=agent_index), theirs
 
     def _cut_off(self) -> set[str]:

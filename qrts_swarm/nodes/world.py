@@ -54,6 +54,7 @@ REALTIME_HZ = 30.0
 SETTLE_S = 0.3  # declarations travel in ms; this margin makes "token seen" imply "subscribers known"
 START_TIMEOUT_S = 60.0
 REFRESH_S = 5.0  # while waiting to start, how often the live tokens are asked for again
+REFRESH_GET_S = 2.0  # and how long the replies are waited for (70 processes share 2 cores then)
 SNAPSHOT_EVERY = 500
 CARRY_BUDGET = MAX_PAYLOAD_BYTES // 2  # bytes of row messages one tick carries at most (the rest: on `carry`)
 
@@ -97,16 +98,19 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
         if out is not None and snapshot is None:  # a fresh start: chunks of an unreadable snapshot are not ours
             for _, stale in chunk_files(snapshot_dir(out)):
                 stale.unlink()
-        if not _wait_to_start(cfg, membership, node, start_timeout_s, site, resuming=snapshot is not None):
+        start = count_start(out, run_id)  # every tick says which start of the world it is of
+        # started again (even before its first snapshot): the swarm is running, so it waits for nobody in particular
+        if not _wait_to_start(cfg, membership, node, start_timeout_s, site, resuming=snapshot is not None or start > 0):
             return 0
         swarm = _Robots(cfg, membership, record, snapshot, bus, site)
-        start = count_start(out, run_id)  # every tick says which start of the world it is of
         if snapshot is not None:
             roster_changed.set()  # members that left while the world was down are dropped at the first tick
         world, tick = swarm.world, swarm.first_tick
         snapshot_from, obs, obs_episode = tick, None, None
         if rosters is not None and start > 0:
             rosters.hear_others(deadline_s + SETTLE_S, node.stop)
+        elif rosters is not None:  # the run's first start: every world begins at tick 0 together
+            rosters.first_wait_s = start_timeout_s
         if rosters is not None and rosters.ahead[0] > tick:  # the other sites tick on: join them, with their start
             log.info("world: site %d joins the other sites at tick %d (from tick %d)", site, rosters.ahead[0], tick)
             tick, start = rosters.ahead
@@ -282,14 +286,18 @@ def _wait_to_start(cfg: Config, membership: Membership, node: NodeRuntime, timeo
                 return False
             if time.monotonic() > refresh_at:  # a token the subscriber missed is found by asking
                 before = len(membership.ids(role))
-                membership.refresh()
+                membership.refresh(REFRESH_GET_S)
                 if len(membership.ids(role)) > before:
-                    log.info("world: asked again, %d more %s(s) found", len(membership.ids(role)) - before, role)
+                    log.info("world: asked again, %d more %s(s) found (%d of %d)", len(membership.ids(role)) - before,
+                             role, len(membership.ids(role)), count)
                 refresh_at = time.monotonic() + REFRESH_S
             if len(membership.ids(role)) > present:  # still joining: the wait goes on
                 deadline, present = time.monotonic() + timeout, len(membership.ids(role))
             elif time.monotonic() > deadline:  # an error exit, so the launcher reports it (not a finished run)
-                raise RuntimeError(f"world: {count} {role}(s) did not join ({present} did), none more within "
+                missing = sorted({f"a{i}" for i in range(cfg.agents)} - set(membership.ids(role)), key=agent_index) \
+                    if role == "agent" and not resuming else []
+                named = f": {', '.join(missing[:8])}{' ...' if len(missing) > 8 else ''} missing" if missing else ""
+                raise RuntimeError(f"world: {count} {role}(s) did not join ({present} did{named}), none more within "
                                    f"{timeout:.0f} s")
     node.stop.wait(SETTLE_S)
     return not node.stop.is_set()
