@@ -116,7 +116,9 @@ def test_scale_reports_each_swarm_beside_8_robots_on_one_site():
     for case in bus:
         assert case["cpu_ms_per_agent_tick"] > 0 and case["ticks_per_s"] > 0 and case["agent_mib_max"] > 10
         roles = set(case["cpu_ms_per_tick_by_role"]) - {"total"}
-        assert roles == ({"world", "agent", "coordinator"} if case["aggregation"] == "coordinator" else {"world", "agent"})
+        assert roles == ({"world", "agent", "coordinator", "router"} if case["aggregation"] == "coordinator"
+                         else {"world", "agent", "router"})
+        assert 0 <= case["cpu_ms_per_tick_by_role"]["router"] < case["cpu_ms_per_tick_by_role"]["total"]
         assert case["cpu_ms_per_agent_tick"] == pytest.approx(case["cpu_ms_per_tick_by_role"]["total"] / case["agents"],
                                                             abs=1e-3)
     assert [c["cpu_ratio_to_8"] for c in bus if c["agents"] == 8] == [1.0, 1.0]

@@ -51,6 +51,7 @@ def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> N
     (["router", "--listen", "tcp/127.0.0.1:http"], ["--listen", "port"]),
     (["run", "--config", "/nonexistent/cfg.json"], ["--config", "no such file"]),
     (["run", "--engine", "inprocess", "--dashboard"], ["--dashboard", "--engine bus"]),
+    (["run", "--engine", "inprocess", "--topology", "star"], ["--topology star", "--engine bus"]),
     (["run", "--dashboard", "localhost"], ["--dashboard localhost", "HOST:PORT"]),
     (["dashboard", "--run", "R", "--listen", "127.0.0.1:99999"], ["--listen", "HOST:PORT"]),
     (["dashboard", "--run", "R", "--zenoh-listen", "tcp/127.0.0.1:http"], ["--listen", "port"]),

@@ -38,6 +38,7 @@ from typing import Callable, Sequence
 import zenoh
 
 MODES = ("peer", "client", "router")
+TOPOLOGIES = ("auto", "mesh", "star")  # how a launched run's nodes reach each other (nodes/launcher.node_topology)
 CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2.0}
 DEFAULT_LEASE_MS = 1000
 DEFAULT_ROUTER_PORT = 7447

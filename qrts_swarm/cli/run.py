@@ -12,6 +12,7 @@ from typing import Any
 
 import click
 
+from qrts_swarm.bus.session import TOPOLOGIES
 from qrts_swarm.cli.common import checked_id, fail
 from qrts_swarm.cli.options import CHECKPOINT_EVERY, SNAPSHOT_EVERY, DefaultFrom, bus_options, config_flags, \
     deadline_option, load_config
@@ -31,13 +32,17 @@ SUMMARY_KEYS = ("run_id", "engine", "agents", "iterations", "wall_s", "ticks_per
               metavar="[HOST:PORT]", help="bus: serve the live dashboard beside the run (default 127.0.0.1:8765); "
                                           "its URL is printed.")
 @deadline_option("bus, lockstep: seconds a silent live member is waited for.")
-def run(config_file, engine, out, quiet, dashboard_listen, deadline, **flags) -> None:
+@click.option("--topology", type=click.Choice(TOPOLOGIES), default="auto", show_default=True,
+              help="bus: mesh (peers, one hop), star (clients of the router) or auto (mesh up to 40 processes).")
+def run(config_file, engine, out, quiet, dashboard_listen, deadline, topology, **flags) -> None:
     """Train the swarm (the main job) and write the run directory."""
     from qrts_swarm.engine.run import verdict
 
     cfg = load_config(config_file, flags)
     if engine == "inprocess" and dashboard_listen is not None:
         fail("--dashboard: the dashboard follows a bus run's messages; drop it, or use --engine bus")
+    if engine == "inprocess" and topology != "auto":
+        fail(f"--topology {topology}: how a bus run's nodes reach each other; drop it, or use --engine bus")
     if engine == "inprocess":
         from qrts_swarm.engine.run import run_inprocess
 
@@ -49,7 +54,8 @@ def run(config_file, engine, out, quiet, dashboard_listen, deadline, **flags) ->
         run_id = new_run_id()
         try:
             with _dashboard(Path(out), run_id, dashboard_listen):
-                summary = run_bus(cfg, Path(out), run_id=run_id, progress=not quiet, deadline_s=deadline)
+                summary = run_bus(cfg, Path(out), run_id=run_id, progress=not quiet, deadline_s=deadline,
+                                  topology=topology)
         except RuntimeError as exc:  # a node could not start (the message names the log file)
             fail(str(exc))
     _draw_run_pictures(Path(out))

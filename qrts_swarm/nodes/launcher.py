@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from qrts_swarm.bus import Bus, Inbox, SessionOptions, free_port, keys, loopback_endpoint
-from qrts_swarm.bus.session import DEFAULT_LEASE_MS
+from qrts_swarm.bus.session import DEFAULT_LEASE_MS, TOPOLOGIES
 from qrts_swarm.core.config import Config
 from qrts_swarm.engine import rundir
 from qrts_swarm.engine.run import ProgressBar, new_run_id
@@ -34,14 +34,17 @@ from qrts_swarm.nodes.supervisor import Supervisor, role_of
 
 LEASE_MS_PER_PROCESS = 60  # a 74-process run (64 agents on 8 sites, a coordinator, the router): 4.4 s
 LEASE_DEFAULT_UP_TO = 40  # processes: up to here the default lease (what the fault tests of 16 agents measure)
+MESH_UP_TO = 40  # processes: up to here a full peer mesh (one hop), above it a star through the router (docs/bus.md)
 # a previous run's folders and files in --out: its checkpoints must not be resumed
 STALE_FOLDERS = ("agents", "nodes", "logs", "world")
 STALE_FILES = ("world.json", "world.npz", "coordinator.npz", "coordinator.prev.npz", "summary.json")
 
 
 def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool = True,
-            deadline_s: float = DEFAULT_DEADLINE_S, checkpoint_every: int = CHECKPOINT_EVERY) -> dict[str, Any]:
-    """Run the swarm as processes on a Zenoh bus on loopback; write the run directory; return the summary."""
+            deadline_s: float = DEFAULT_DEADLINE_S, checkpoint_every: int = CHECKPOINT_EVERY,
+            topology: str = "auto") -> dict[str, Any]:
+    """Run the swarm as processes on a Zenoh bus on loopback; write the run directory; return the summary.
+    `topology` (TOPOLOGIES): how the nodes reach each other, see `node_topology`."""
     cfg.validate()
     if refusal := bus_refusal(cfg):
         raise RuntimeError(refusal)
@@ -59,8 +62,8 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
     previous = signal.signal(signal.SIGINT, lambda *_: interrupted.update(flag=True))
     children, control, bus = Children(out), None, None
     lease = ["--lease-ms", str(lease_ms(cfg))]
-    common = ["--run", run_id, "--mode", "peer", "--listen", "tcp/127.0.0.1:0", "--connect", endpoint, "--out",
-              str(out), "--config", str(out / "run.json"), "--deadline", str(deadline_s), *lease]
+    common = ["--run", run_id, *node_topology(cfg, topology), "--connect", endpoint, "--out", str(out), "--config", str(out / "run.json"),
+              "--deadline", str(deadline_s), *lease]
     commands: dict[str, Callable[[str], list[str]]] = {
         "agent": lambda agent: ["agent", *common, "--id", agent, "--checkpoint-every", str(checkpoint_every)],
         "coordinator": lambda _: ["coordinator", *common, "--checkpoint-every", str(checkpoint_every)],
@@ -104,10 +107,26 @@ def run_bus(cfg: Config, out: Path, *, run_id: str | None = None, progress: bool
                      control.faults if control is not None else [], supervision=supervisor.report())
 
 
+def node_topology(cfg: Config, topology: str = "auto") -> list[str]:
+    """Every node's session options: a full peer mesh (each message one hop; the nodes listen too), or a star whose
+    every node is a client of the router. auto: the mesh up to MESH_UP_TO processes. At 64 agents on 8 sites the mesh
+    (75 processes, 2775 links) ran 2.7 ticks/s (coordinator) and 1.8 (p2p), and worlds missed agents' tokens at the
+    start; the star ran 9.6 and 3.8 on half the CPU (docs/bus.md)."""
+    if topology not in TOPOLOGIES:
+        raise ValueError(f"topology {topology!r}: one of {', '.join(TOPOLOGIES)}")
+    mesh = topology == "mesh" or (topology == "auto" and run_processes(cfg) <= MESH_UP_TO)
+    return ["--mode", "peer", "--listen", "tcp/127.0.0.1:0"] if mesh else ["--mode", "client"]
+
+
+def run_processes(cfg: Config) -> int:
+    """The run's processes: agents, worlds, the coordinator and the router."""
+    return cfg.agents + cfg.sites + (cfg.aggregation == "coordinator") + 1
+
+
 def lease_ms(cfg: Config) -> int:
     """The Zenoh lease of every node of a run on this machine: the default, or longer for a large swarm, whose
     processes all share the cores (64 agents starting on 2 cores leave a process unscheduled for over a second)."""
-    processes = cfg.agents + cfg.sites + (cfg.aggregation == "coordinator") + 1
+    processes = run_processes(cfg)
     return DEFAULT_LEASE_MS if processes <= LEASE_DEFAULT_UP_TO else max(DEFAULT_LEASE_MS, LEASE_MS_PER_PROCESS * processes)
 
 

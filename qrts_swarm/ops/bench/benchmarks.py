@@ -281,7 +281,10 @@ def _bus_scale(quick: bool) -> list[dict]:
                               "iterations": iterations, "error": str(exc)[:600]})
                 continue
             cpu = cpu_ms_per_tick(run)
-            per_agent_tick = cpu["total"] / agents  # the world(s), the coordinator and the agents; not the router
+            if "router_cpu_s" in run:  # every process's CPU: above MESH_UP_TO processes the router carries every message
+                cpu["router"] = round(1000 * run["router_cpu_s"] / max(1, run["iterations"]), 3)
+                cpu["total"] = round(cpu["total"] + cpu["router"], 3)
+            per_agent_tick = cpu["total"] / agents  # the world(s), the coordinator, the agents and the router
             base = per_agent_tick if base is None else base
             agent_mib = [kb / 1024 for name, kb in peaks.items() if name.startswith("a") and name[1:].isdigit()]
             case = {"aggregation": aggregation, "agents": agents, "sites": agents // 8, "staleness": 1,
@@ -362,6 +365,7 @@ def bench_tick_breakdown(quick: bool) -> dict:
 BUS_AGENTS = (1, 4, 8)
 BUS_AGGREGATIONS = ("coordinator", "p2p")
 MEMORY_POLL_S = 0.2
+CLOCK_TICKS = os.sysconf("SC_CLK_TCK")  # /proc/<pid>/stat counts CPU time in these
 
 
 def bus_run(agents: int, aggregation: str, iterations: int, seed: int = 0,
@@ -376,15 +380,22 @@ def bus_run(agents: int, aggregation: str, iterations: int, seed: int = 0,
                                  "--sites", str(sites), "--out", str(out)],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         peaks: dict[str, int] = {}
+        router_cpu: list[tuple[float, float]] = []  # (time, the router's CPU s so far): it writes no node file
         while proc.poll() is None:
-            for name, kb in _children_hwm(proc.pid).items():
+            for name, (kb, cpu_s) in _children_hwm(proc.pid).items():
                 peaks[name] = max(kb, peaks.get(name, 0))
+                if name == "router":
+                    router_cpu.append((time.monotonic(), cpu_s))
             time.sleep(MEMORY_POLL_S)
         if proc.returncode != 0:  # the run directory goes with the temporary folder: keep the logs' tails
             logs = "".join(f"\n{log.name}: {log.read_text(errors='replace')[-300:]}" for log in (out / "logs").glob("*.log"))
             raise RuntimeError(f"bus run failed ({proc.returncode}): {proc.stderr.read().decode()[-1000:]}{logs}")
         summary = json.loads((out / "summary.json").read_text())
         summary["node_cpu_s"] = {path.stem: json.loads(path.read_text()).get("cpu_s_loop") for path in (out / "nodes").glob("*.json")}
+        if router_cpu:  # over the world's loop as the nodes' own figures are: from wall_s before its last sample
+            end, total = router_cpu[-1]
+            begun = next((cpu_s for at, cpu_s in router_cpu if at >= end - summary["wall_s"]), total)
+            summary["router_cpu_s"] = total - begun
         return summary, peaks
 
 
@@ -401,8 +412,8 @@ def cpu_ms_per_tick(summary: dict) -> dict[str, float]:
     return {role: round(ms, 3) for role, ms in sorted(by_role.items())}
 
 
-def _children_hwm(parent: int) -> dict[str, int]:
-    """VmHWM (kB) of the direct children of `parent`, named by their role (`--id` for agents)."""
+def _children_hwm(parent: int) -> dict[str, tuple[int, float]]:
+    """(VmHWM kB, CPU s so far) of the direct children of `parent`, named by their role (`--id` for agents)."""
     found = {}
     for entry in os.listdir("/proc"):
         if not entry.isdigit():
@@ -410,6 +421,7 @@ def _children_hwm(parent: int) -> dict[str, int]:
         try:
             status = Path(f"/proc/{entry}/status").read_text()
             args = Path(f"/proc/{entry}/cmdline").read_bytes().decode().split("\0")
+            stat = Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()  # after the name, which may hold spaces
         except OSError:
             continue
         fields = dict(line.split(":", 1) for line in status.splitlines() if ":" in line)
@@ -418,7 +430,7 @@ def _children_hwm(parent: int) -> dict[str, int]:
         role = args[args.index("qrts_swarm") + 1]
         name = args[args.index("--id") + 1] if "--id" in args else \
             f"{role}-{args[args.index('--site') + 1]}" if "--site" in args else role
-        found[name] = int(fields["VmHWM"].split()[0])
+        found[name] = (int(fields["VmHWM"].split()[0]), (int(stat[11]) + int(stat[12])) / CLOCK_TICKS)  # utime + stime
     return found
 
 
