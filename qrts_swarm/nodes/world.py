@@ -99,8 +99,9 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
             for _, stale in chunk_files(snapshot_dir(out)):
                 stale.unlink()
         start = count_start(out, run_id)  # every tick says which start of the world it is of
-        # started again (even before its first snapshot): the swarm is running, so it waits for nobody in particular
-        if not _wait_to_start(cfg, membership, node, start_timeout_s, site, resuming=snapshot is not None or start > 0):
+        # started again (even before its first snapshot): the other sites' worlds may be done, so not waited for
+        if not _wait_to_start(cfg, membership, node, start_timeout_s, site, resuming=snapshot is not None,
+                              restarted=start > 0):
             return 0
         swarm = _Robots(cfg, membership, record, snapshot, bus, site)
         if snapshot is not None:
@@ -272,12 +273,13 @@ class _Robots:
 
 
 def _wait_to_start(cfg: Config, membership: Membership, node: NodeRuntime, timeout: float, site: int = 0,
-                   resuming: bool = False) -> bool:
-    """Every planned agent (one, when resuming), the coordinator and every site's world present, then SETTLE_S for
+                   resuming: bool = False, restarted: bool = False) -> bool:
+    """Every planned agent (one, when resuming), the coordinator and every site's world (not when resuming or started
+    again in the run: the others may be done), then SETTLE_S for
     their declarations to spread. With sites, every planned agent of every site: a world's robots are its site's.
     `timeout` bounds a wait in which nobody new joins (64 agents starting on 2 cores take minutes, but join steadily)."""
     needed = [("agent", 1 if resuming else cfg.agents)] + ([("coordinator", 1)] if cfg.aggregation == "coordinator" else []) \
-        + ([("world", cfg.sites)] if cfg.sites > 1 and not resuming else [])
+        + ([("world", cfg.sites)] if cfg.sites > 1 and not (resuming or restarted) else [])
     for role, count in needed:
         deadline, present = time.monotonic() + timeout, len(membership.ids(role))
         refresh_at = time.monotonic() + REFRESH_S
