@@ -24,6 +24,7 @@ from qrts_swarm.bus import Bus, Inbox, Membership, SessionOptions, keys
 from qrts_swarm.core.config import Config
 from qrts_swarm.core.links import COORDINATOR, LinkModel
 from qrts_swarm.core.qrts import MemberTables
+from qrts_swarm.core.sites import agent_site
 from qrts_swarm.core.state import N_STATES
 from qrts_swarm.core.streams import agent_index
 from qrts_swarm.engine import rundir
@@ -69,7 +70,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
         delay = delays[-1]
 
         def delay_of(agent: str) -> int:
-            return int(site_delays[agent_index(agent) % cfg.sites])
+            return int(site_delays[agent_site(agent, cfg.sites)])
         heard: dict[int, dict[str, bool]] = {}  # tick -> whether each listed agent's rows of it get through (a memo)
 
         def delivered(agent: str, tick: int) -> bool:

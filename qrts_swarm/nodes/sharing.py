@@ -174,7 +174,7 @@ class PeerShare(_Share):
             self.lag_of = self._lag_of
 
     def _lag_of(self, sender: str) -> int:
-        return int(self.site_lags[agent_index(sender) % len(self.site_lags)])
+        return int(self.site_lags[agent_site(sender, len(self.site_lags))])
 
     def begin(self, message: dict[str, Any], lockstep: Lockstep) -> None:
         if lockstep.restarts != self.world_restarts:  # ticks replay from the world's snapshot: the members seen
