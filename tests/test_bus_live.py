@@ -19,9 +19,9 @@ import pytest
 from click.testing import CliRunner
 
 from qrts_swarm.bus import keys
-from qrts_swarm.bus.codec import N_STATES, encode, q_bound
+from qrts_swarm.bus.codec import N_STATES, Rejected, encode, q_bound
 from qrts_swarm.bus.membership import Membership
-from qrts_swarm.bus.node import Bus
+from qrts_swarm.bus.node import Bus, TickGuard
 from qrts_swarm.bus.session import BusError, SessionOptions, free_port, loopback_endpoint, open_session, run_router
 from qrts_swarm.cli.options import bus_options
 
@@ -167,6 +167,25 @@ def test_a_world_reads_only_acts_and_rows_on_its_two_chunk_subscription_and_no_t
     world.tick_guard.check({"kind": "tick", "tick": 13})  # in the window, yet the sender of ticks does not follow it
     assert world.tick_guard.current == 10
     assert world.stats()["rejected"] == {"wrong_kind": 60}  # on q/ and act/: refused; on fault/req: not read
+
+
+def test_a_tick_that_jumped_from_inside_the_window_is_followed_at_once():
+    # a world of several sites, cut off and back, joins the others' tick: its agents follow it without the 3 s resync
+    guard = TickGuard()
+    guard.check({"kind": "tick", "tick": 600})
+    with pytest.raises(Rejected, match="future_tick"):
+        guard.check({"kind": "tick", "tick": 1500})
+    with pytest.raises(Rejected, match="future_tick"):  # a jump from a tick this node never had: not taken
+        guard.check({"kind": "tick", "tick": 1500, "jumped_from": 300})
+    with pytest.raises(Rejected, match="future_tick"):  # only a tick message moves the window
+        guard.check({"kind": "q_rows", "tick": 1500, "jumped_from": 601})
+    guard.check({"kind": "tick", "tick": 1500, "jumped_from": 601})
+    assert guard.current == 1500
+    with pytest.raises(Rejected, match="stale_tick"):  # a "jump" backwards is no jump
+        guard.check({"kind": "tick", "tick": 1300, "jumped_from": 1499})
+    with pytest.raises(Rejected, match="stale_tick"):
+        guard.check({"kind": "q_rows", "tick": 601})
+    assert guard.current == 1500
 
 
 def test_handler_exception_is_counted_not_raised(pair):

@@ -199,7 +199,7 @@ def test_two_sites_on_two_hosts_learn_on_through_a_cut_and_rejoin(tmp_path):
         time.sleep(3.0)
         subprocess.run(["bash", str(NETNS), "link", prefix, "13", "up"], check=True, timeout=10)
         wait_for(lambda: hosts.log("world-0").count("in lockstep with world-1") >= 2, 40, "site 1 back in lockstep")
-        time.sleep(4.0)  # site 1's rows reach the coordinator again
+        time.sleep(2 * DEADLINE_S + 1.0)  # site 1 jumps to site 0's tick within a deadline; its rows reach the coordinator
         hosts.stop("world-0", "world-1")
         hosts.stop("coordinator", "a0", "a1", "a2", "a3")
         hosts.stop("router-h2", "router-h3", "router-h1")

@@ -106,6 +106,8 @@ SCHEMAS: dict[str, Schema] = {
     "tick": Schema({
         "tick": _TICK,
         "start": _START,
+        # with sites: the tick this world left to join the other sites' (its agents follow it out of their window)
+        "jumped_from": Spec("int", 0, MAX_INT, optional=True),
         "episode": Spec("int", 0, MAX_INT),
         "training": Spec("bool"),
         "agents": Spec("ids", length="N", unique=True),

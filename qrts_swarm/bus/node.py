@@ -76,7 +76,9 @@ class TickGuard:
     `tick` message moves it forward, except at a node that sends ticks (the world, `follows=False`),
     which sets it itself: a tick someone else sends must not move the world's window. After
     RESYNC_S without an accepted tick (a partition, a restarted world) the next tick is taken whatever
-    its number, so a node cut off for longer than the window can rejoin."""
+    its number, so a node cut off for longer than the window can rejoin. A `tick` that says it jumped from a tick
+    inside the window (`jumped_from`: a world of several sites joining the others after a partition) is taken
+    at once: its agents follow it without waiting out RESYNC_S."""
 
     RESYNC_S = 3.0
 
@@ -92,13 +94,15 @@ class TickGuard:
         with self._lock:
             current, tick = self.current, message["tick"]
             is_tick = message["kind"] == "tick"
-            if current is not None and not (is_tick and time.monotonic() - self._last_tick_at > self.RESYNC_S):
+            left = message.get("jumped_from") if is_tick else None
+            jumped = left is not None and current is not None and current - self.behind <= left <= current + self.ahead < tick
+            if current is not None and not jumped and not (is_tick and time.monotonic() - self._last_tick_at > self.RESYNC_S):
                 if tick < current - self.behind:
                     raise Rejected("stale_tick", f"{message['kind']} tick {tick} < current {current} - {self.behind}")
                 if tick > current + self.ahead:
                     raise Rejected("future_tick", f"{message['kind']} tick {tick} > current {current} + {self.ahead}")
             if is_tick and self.follows:
-                if current is None or tick > current or time.monotonic() - self._last_tick_at > self.RESYNC_S:
+                if current is None or tick > current or jumped or time.monotonic() - self._last_tick_at > self.RESYNC_S:
                     self.current = tick
                 self._last_tick_at = time.monotonic()
 

@@ -33,7 +33,7 @@ from qrts_swarm.engine import rundir
 from qrts_swarm.nodes.lockstep import DEFAULT_DEADLINE_S, Lockstep, WorldStarts
 from qrts_swarm.nodes.run_config import fetch_config, run_q_bound
 from qrts_swarm.nodes.runtime import CHECKPOINT_EVERY, NodeRuntime, table_digest
-from qrts_swarm.nodes.sharing import NO_ROWS, create_share, subscribe_ticks_and_rows
+from qrts_swarm.nodes.sharing import EVERY_ROW, NO_ROWS, create_share, subscribe_ticks_and_rows
 
 log = logging.getLogger("qrts_swarm.nodes.agent")
 START_WAIT_S = 10.0  # for the world's / coordinator's token before the warm-start queries (then go on anyway)
@@ -110,7 +110,11 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
                 log.info("%s: replaced by a new learner at tick %d (churn)", agent_id, t)
             changed = learners.observe(message["distances"][me:me + 1], message["inside"][me:me + 1],
                                        message["nearby"][me:me + 1], share.view)
-            share.send_own(t, NO_ROWS if changed[0] < 0 else changed)
+            if lockstep.gap:  # e.g. rows sent just before its world jumped were refused as stale
+                share.send_own(t, EVERY_ROW)
+                lockstep.gap = False
+            else:
+                share.send_own(t, NO_ROWS if changed[0] < 0 else changed)
             acts_first = not learners.deciding[0]  # it holds or avoids: act now, take the rows while the world steps
             if not acts_first:
                 share.wait_rows(lockstep, t, acted=False)

@@ -50,7 +50,7 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
         bus.subscribe(keys.q_rows_all(run_id), "q_rows", box)
         _serve_tables(bus, swarm, folded)
         world_starts = WorldStarts(bus)  # a restarted world replays ticks from its snapshot: count them again
-        membership = Membership(bus, on_change=world_starts)
+        membership = world_starts.membership = Membership(bus, on_change=world_starts)
         restored = _from_checkpoint(bus, swarm, out)
         bus.declare_token()
         qsw_key = keys.qsw(run_id)

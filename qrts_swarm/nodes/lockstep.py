@@ -48,15 +48,20 @@ def sender(message: Message) -> str:
 class WorldStarts:
     """A Membership callback counting world (re)starts: a restarted world replays ticks from its snapshot,
     so a node resets its tick order (and its bus's tick window) when `count` moves. `world`: count only that
-    world's (an agent's own site's), else any."""
+    world's (an agent's own site's), else any world that joins while no other is alive (with sites, a world that
+    comes back beside live ones joins their tick: nothing replays). `membership`: set once it is built."""
 
     def __init__(self, bus: Bus, world: str | None = None):
         self.bus, self.count, self.world = bus, 0, world
+        self.membership: Membership | None = None
 
     def __call__(self, event: str, member) -> None:
-        if event == "joined" and member.role == "world" and self.world in (None, member.node_id):
-            self.bus.tick_guard.current = None  # the window restarts from the world's first tick
-            self.count += 1
+        if event != "joined" or member.role != "world" or self.world not in (None, member.node_id):
+            return
+        if self.world is None and self.membership is not None and set(self.membership.ids("world")) - {member.node_id}:
+            return
+        self.bus.tick_guard.current = None  # the window restarts from the world's first tick
+        self.count += 1
 
 
 class Lockstep:
@@ -73,6 +78,7 @@ class Lockstep:
         self.next: Message | None = None  # a tick that arrived while waiting at a barrier
         self.late = self.missed = 0
         self.unheard: set[str] = set()  # senders whose message of some tick was missed
+        self.gap = False  # ticks were skipped or replay (a partition, a jump, a restart): what this node sent may be lost
         self.idle = False  # the last next_tick saw no message at all
         self.restarts = 0  # world restarts seen: tick numbers replay from the world's snapshot after each
         self._world_starts = world_starts
@@ -103,7 +109,7 @@ class Lockstep:
         if (self.current >= 0 and message["tick"] > self.current + 1) or self._after_restart:
             # ticks never seen (a partition), or a restarted world: their senders' tables are re-fetched
             self.unheard |= set(message.get("swarm", message["agents"])) | {keys.COORDINATOR_ID}
-            self._after_restart = False
+            self._after_restart, self.gap = False, True
         self.current = message["tick"]
         return message
 

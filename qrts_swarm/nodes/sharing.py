@@ -43,6 +43,7 @@ from qrts_swarm.nodes.run_config import from_member
 RESYNC_EVERY_S = 1.0  # how often the rows of missed row messages are re-fetched by query
 STALE_GRACE_S = 0.1  # staleness K > 0: how long a row may be late after its K ticks before it is skipped
 NO_ROWS = np.zeros(0, dtype=np.int64)
+EVERY_ROW = np.arange(N_STATES, dtype=np.int64)  # sent once after skipped ticks: what was sent meanwhile may be lost
 RELAY_FIELDS = ("relay_origins", "relay_states", "relay_values", "relay_starts", "relay_ticks")
 TICK_SPAN = 2**32  # a row's stamp is start * TICK_SPAN + tick (a run has fewer ticks), so one int orders them
 

@@ -120,10 +120,11 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
         record.started_at = record.started_at or time.time()  # from the snapshot on a resume: wall_s is the run's
         world.observe()  # loads the compiled sensor kernels before the loop's CPU count starts
         node.loop_started()
+        jumped_from = None
         while tick < cfg.episodes * cfg.iterations and not node.stop.is_set():
-            if rosters is not None and rosters.ahead[0] > tick:  # this world was stopped: the other sites went on
+            if rosters is not None and rosters.ahead[0] > tick:  # this world was stopped or cut off: the others went on
                 log.info("world: site %d jumps from tick %d to the other sites' %d", site, tick, rosters.ahead[0])
-                tick = rosters.ahead[0]
+                jumped_from, tick = tick, rosters.ahead[0]
             episode, iteration = divmod(tick, cfg.iterations)
             if episode != obs_episode:  # a new episode, or the snapshot's poses on resuming
                 obs = world.reset(poses=snapshot["poses"] if obs is None and snapshot is not None else None)
@@ -140,6 +141,8 @@ def serve(cfg: Config, run_id: str, opts: SessionOptions, out: Path | None, *,
                     carrier.payloads.extend(theirs)
             fields, idx = swarm.tick_fields(cfg, obs, tick, episode, everyone)
             fields["start"] = start
+            if jumped_from is not None:  # its agents take this tick though it is past their window
+                fields["jumped_from"], jumped_from = jumped_from, None
             if carrier is not None:
                 fields["carried"] = carrier.take()
             bus.tick_guard.advance(tick)  # acts outside the window around this tick are refused
