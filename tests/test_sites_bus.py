@@ -95,17 +95,18 @@ def test_a_run_on_several_sites_ends_with_its_in_process_twins_tables_and_succes
 
 
 def test_a_star_through_the_router_learns_what_the_mesh_learns(tmp_path):
-    """--topology star (every node a client of the router, what `auto` picks above 40 processes: 64 agents on 8 sites)
+    """--topology star (every node a client of the router, what `auto` picks above MESH_UP_TO processes: 32 agents on 4 sites)
     changes how messages travel, not what is learned: the tables of the in-process twin."""
-    from qrts_swarm.nodes.launcher import MESH_UP_TO, node_topology, run_processes
+    from qrts_swarm.bus.session import MESH_UP_TO
+    from qrts_swarm.nodes.launcher import node_topology, run_processes
 
     cfg = Config(aggregation="p2p", agents=4, sites=2, episodes=1, iterations=200, seed=2,
                  links=LinkConfig(site_delay=({"sites": [0, 1], "delay": 1},)))
     summary = bus_run(tmp_path / "star", cfg, "--topology", "star")
     assert summary["q_local_sha256"] == [rundir.q_swarm_sha256(q) for q in train(cfg).q_local]
     assert summary["deadline_misses"] == 0 and summary["crashes"] == []
-    big = Config(agents=64, sites=8)
-    assert run_processes(big) > MESH_UP_TO >= run_processes(cfg)
+    big = Config(agents=32, sites=4)
+    assert run_processes(big) > MESH_UP_TO >= run_processes(Config(agents=16, sites=2, aggregation="coordinator"))
     assert node_topology(big) == ["--mode", "client"] and node_topology(cfg)[:2] == ["--mode", "peer"]
 
 

@@ -39,6 +39,9 @@ import zenoh
 
 MODES = ("peer", "client", "router")
 TOPOLOGIES = ("auto", "mesh", "star")  # how a launched run's nodes reach each other (nodes/launcher.node_topology)
+# processes: auto's full peer mesh up to here, a star through the router above (the star ran faster from 32 agents
+# on 4 sites, 38 processes, on; the mesh at 4 agents; 16 on 2 sites, 20 processes, were even: docs/bus.md)
+MESH_UP_TO = 24
 CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2.0}
 DEFAULT_LEASE_MS = 1000
 DEFAULT_ROUTER_PORT = 7447

@@ -12,7 +12,7 @@ from typing import Any
 
 import click
 
-from qrts_swarm.bus.session import TOPOLOGIES
+from qrts_swarm.bus.session import MESH_UP_TO, TOPOLOGIES
 from qrts_swarm.cli.common import checked_id, fail
 from qrts_swarm.cli.options import CHECKPOINT_EVERY, SNAPSHOT_EVERY, DefaultFrom, bus_options, config_flags, \
     deadline_option, load_config
@@ -33,7 +33,8 @@ SUMMARY_KEYS = ("run_id", "engine", "agents", "iterations", "wall_s", "ticks_per
                                           "its URL is printed.")
 @deadline_option("bus, lockstep: seconds a silent live member is waited for.")
 @click.option("--topology", type=click.Choice(TOPOLOGIES), default="auto", show_default=True,
-              help="bus: mesh (peers, one hop), star (clients of the router) or auto (mesh up to 40 processes).")
+              help=f"bus: mesh (peers, one hop), star (clients of the router) or auto (mesh up to {MESH_UP_TO} "
+                   "processes: agents, worlds, coordinator, router).")
 def run(config_file, engine, out, quiet, dashboard_listen, deadline, topology, **flags) -> None:
     """Train the swarm (the main job) and write the run directory."""
     from qrts_swarm.engine.run import verdict

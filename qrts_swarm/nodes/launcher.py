@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from qrts_swarm.bus import Bus, Inbox, SessionOptions, free_port, keys, loopback_endpoint
-from qrts_swarm.bus.session import DEFAULT_LEASE_MS, TOPOLOGIES
+from qrts_swarm.bus.session import DEFAULT_LEASE_MS, MESH_UP_TO, TOPOLOGIES
 from qrts_swarm.core.config import Config
 from qrts_swarm.engine import rundir
 from qrts_swarm.engine.run import ProgressBar, new_run_id
@@ -34,7 +34,6 @@ from qrts_swarm.nodes.supervisor import Supervisor, role_of
 
 LEASE_MS_PER_PROCESS = 60  # a 74-process run (64 agents on 8 sites, a coordinator, the router): 4.4 s
 LEASE_DEFAULT_UP_TO = 40  # processes: up to here the default lease (what the fault tests of 16 agents measure)
-MESH_UP_TO = 40  # processes: up to here a full peer mesh (one hop), above it a star through the router (docs/bus.md)
 # a previous run's folders and files in --out: its checkpoints must not be resumed
 STALE_FOLDERS = ("agents", "nodes", "logs", "world")
 STALE_FILES = ("world.json", "world.npz", "coordinator.npz", "coordinator.prev.npz", "summary.json")
@@ -111,7 +110,8 @@ def node_topology(cfg: Config, topology: str = "auto") -> list[str]:
     """Every node's session options: a full peer mesh (each message one hop; the nodes listen too), or a star whose
     every node is a client of the router. auto: the mesh up to MESH_UP_TO processes. At 64 agents on 8 sites the mesh
     (75 processes, 2775 links) ran 2.7 ticks/s (coordinator) and 1.8 (p2p), and worlds missed agents' tokens at the
-    start; the star ran 9.6 and 3.8 on half the CPU (docs/bus.md)."""
+    start; the star ran 9.6 and 3.8 on half the CPU; at 32 agents on 4 sites, 19.1 and 8.9 against 26.7 and 12.1
+    (docs/bus.md)."""
     if topology not in TOPOLOGIES:
         raise ValueError(f"topology {topology!r}: one of {', '.join(TOPOLOGIES)}")
     mesh = topology == "mesh" or (topology == "auto" and run_processes(cfg) <= MESH_UP_TO)
