@@ -261,7 +261,7 @@ def bench_scale(quick: bool) -> dict:
                           "met": None if goal is None else ratio <= goal})
     return {"description": "train(Config(agents=N, sites=N/8)): ms per tick, and its ratio to 8 robots on 1 site; "
                            "bus: `run --engine bus --sites N/8 --staleness 1`, CPU per agent-tick (the main-loop CPU of "
-                           "every world, coordinator and agent / agents / ticks; the router's is not counted), its "
+                           "every world, coordinator and agent, plus the router's over the world's loop, / agents / ticks), its "
                            "ratio to 8 agents, ticks/s and agent memory",
             "cases": cases, "bus_cases": _bus_scale(quick)}
 
