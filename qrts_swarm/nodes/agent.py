@@ -110,11 +110,9 @@ def serve(cfg: Config | None, run_id: str, agent_id: str, opts: SessionOptions, 
                 log.info("%s: replaced by a new learner at tick %d (churn)", agent_id, t)
             changed = learners.observe(message["distances"][me:me + 1], message["inside"][me:me + 1],
                                        message["nearby"][me:me + 1], share.view)
-            if lockstep.gap:  # e.g. rows sent just before its world jumped were refused as stale
-                share.send_own(t, EVERY_ROW)
-                lockstep.gap = False
-            else:
-                share.send_own(t, NO_ROWS if changed[0] < 0 else changed)
+            # after skipped ticks, every row: e.g. the rows sent just before its world jumped were refused as stale
+            share.send_own(t, EVERY_ROW if lockstep.gap else NO_ROWS if changed[0] < 0 else changed)
+            lockstep.gap = False
             acts_first = not learners.deciding[0]  # it holds or avoids: act now, take the rows while the world steps
             if not acts_first:
                 share.wait_rows(lockstep, t, acted=False)
